@@ -1,0 +1,147 @@
+"""Neighbour search on a uniform voxel grid (paper section 6.2): O(N) per step, no neighbour lists.
+
+Particles are sorted by voxel each step (x fastest), so the 3x3x3 voxels around a particle form nine
+contiguous runs of the sorted arrays. Kernels loop over those runs directly; storing neighbour lists would
+cost ~160 bytes per particle, twice the paper's whole per-particle budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+
+@dataclass
+class VoxelGrid:
+    """Voxel index of every (sorted) particle and where each voxel's run of particles starts."""
+
+    origin: np.ndarray  # (3,) float64
+    cell_size: float
+    dims: np.ndarray  # (3,) int64: nx, ny, nz
+    cell_of: np.ndarray  # (n,) int32, voxel of each particle after sorting, non-decreasing
+    cell_start: np.ndarray  # (nx*ny*nz + 1,) int32
+
+
+@njit(cache=True)
+def _bounds(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    lo = [np.inf, np.inf, np.inf]
+    hi = [-np.inf, -np.inf, -np.inf]
+    for i in range(x.shape[0]):
+        lo[0] = min(lo[0], x[i]); hi[0] = max(hi[0], x[i])
+        lo[1] = min(lo[1], y[i]); hi[1] = max(hi[1], y[i])
+        lo[2] = min(lo[2], z[i]); hi[2] = max(hi[2], z[i])
+    return lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+
+
+@njit(cache=True, parallel=True)
+def _voxel_ids(x, y, z, ox, oy, oz, inv_cell, nx, ny, nz, out):
+    for i in prange(x.shape[0]):
+        cx = min(int((x[i] - ox) * inv_cell), nx - 1)
+        cy = min(int((y[i] - oy) * inv_cell), ny - 1)
+        cz = min(int((z[i] - oz) * inv_cell), nz - 1)
+        out[i] = (cz * ny + cy) * nx + cx
+
+
+@njit(cache=True)
+def _counting_sort(cell_of: np.ndarray, n_cells: int, cell_start: np.ndarray, order: np.ndarray) -> None:
+    """Stable counting sort: order[k] is the particle placed k-th; cell_start gets the run boundaries."""
+    cell_start[:] = 0
+    for i in range(cell_of.shape[0]):
+        cell_start[cell_of[i] + 1] += 1
+    for c in range(n_cells):
+        cell_start[c + 1] += cell_start[c]
+    fill = cell_start[:-1].copy()
+    for i in range(cell_of.shape[0]):
+        c = cell_of[i]
+        order[fill[c]] = i
+        fill[c] += 1
+
+
+def build_grid(x: np.ndarray, y: np.ndarray, z: np.ndarray, cell_size: float, cell_of: np.ndarray,
+               order: np.ndarray) -> VoxelGrid:
+    """Voxelise the particles' bounding box; fill ``order`` with the voxel-sorted permutation.
+
+    ``cell_of`` and ``order`` are caller-owned int32 buffers of length n (reused every step). After the caller
+    permutes its particle arrays by ``order``, ``cell_of`` (also permuted here) is non-decreasing.
+    """
+    lo_x, lo_y, lo_z, hi_x, hi_y, hi_z = _bounds(x, y, z)
+    origin = np.array([lo_x, lo_y, lo_z], np.float64)
+    dims = (np.floor((np.array([hi_x, hi_y, hi_z]) - origin) / cell_size).astype(np.int64) + 1)
+    n_cells = int(np.prod(dims))
+    cell_start = np.empty(n_cells + 1, np.int32)
+    _voxel_ids(x, y, z, origin[0], origin[1], origin[2], 1.0 / cell_size, dims[0], dims[1], dims[2], cell_of)
+    _counting_sort(cell_of, n_cells, cell_start, order)
+    cell_of[:] = cell_of[order]
+    return VoxelGrid(origin, cell_size, dims, cell_of, cell_start)
+
+
+@njit(cache=True, inline="always")
+def neighbour_run(k: int, cell: int, nx: int, ny: int, nz: int, cell_start: np.ndarray) -> tuple[int, int]:
+    """Sorted-index range [lo, hi) of the k-th (0..8) row of three voxels around ``cell``; empty if outside."""
+    cx = cell % nx
+    cy = (cell // nx) % ny
+    cz = cell // (nx * ny)
+    ry = cy + k % 3 - 1
+    rz = cz + k // 3 - 1
+    if ry < 0 or ry >= ny or rz < 0 or rz >= nz:
+        return 0, 0
+    row = (rz * ny + ry) * nx
+    return cell_start[row + max(cx - 1, 0)], cell_start[row + min(cx + 1, nx - 1) + 1]
+
+
+@njit(cache=True, parallel=True)
+def _count_grid(x, y, z, radius, cell_of, nx, ny, nz, cell_start, counts):
+    r2 = radius * radius
+    for i in prange(x.shape[0]):
+        c = 0
+        for k in range(9):
+            lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+            for j in range(lo, hi):
+                d2 = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 + (z[i] - z[j]) ** 2
+                if j != i and d2 < r2:
+                    c += 1
+        counts[i] = c
+
+
+def neighbour_pairs(points: np.ndarray, radius: float) -> set[tuple[int, int]]:
+    """All pairs (i, j), i != j, closer than ``radius``, found through the voxel grid (for tests and tools)."""
+    n = points.shape[0]
+    x, y, z = (np.ascontiguousarray(points[:, a], np.float32) for a in range(3))
+    cell_of, order = np.empty(n, np.int32), np.empty(n, np.int32)
+    grid = build_grid(x, y, z, radius, cell_of, order)
+    xs, ys, zs = x[order], y[order], z[order]
+    r2 = np.float32(radius) ** 2
+    pairs = set()
+    nx, ny, nz = (int(d) for d in grid.dims)
+    for i in range(n):
+        for k in range(9):
+            lo, hi = neighbour_run(k, int(grid.cell_of[i]), nx, ny, nz, grid.cell_start)
+            for j in range(lo, hi):
+                d2 = (xs[i] - xs[j]) ** 2 + (ys[i] - ys[j]) ** 2 + (zs[i] - zs[j]) ** 2
+                if j != i and d2 < r2:
+                    pairs.add((int(order[i]), int(order[j])))
+    return pairs
+
+
+def neighbour_counts(points: np.ndarray, radius: float) -> np.ndarray:
+    """Number of neighbours within ``radius`` of each point, in the input order, via the compiled grid kernel."""
+    n = points.shape[0]
+    x, y, z = (np.ascontiguousarray(points[:, a], np.float32) for a in range(3))
+    cell_of, order = np.empty(n, np.int32), np.empty(n, np.int32)
+    grid = build_grid(x, y, z, radius, cell_of, order)
+    counts = np.empty(n, np.int64)
+    nx, ny, nz = (int(d) for d in grid.dims)
+    _count_grid(x[order], y[order], z[order], np.float32(radius), grid.cell_of, nx, ny, nz, grid.cell_start, counts)
+    out = np.empty(n, np.int64)
+    out[order] = counts
+    return out
+
+
+def brute_force_pairs(points: np.ndarray, radius: float) -> set[tuple[int, int]]:
+    """The reference: every pair tested, in the same float32 arithmetic as the grid kernels."""
+    p = points.astype(np.float32)
+    d2 = ((p[:, None, :] - p[None, :, :]) ** 2).sum(axis=2)
+    i, j = np.nonzero((d2 < np.float32(radius) ** 2) & ~np.eye(len(p), dtype=bool))
+    return set(zip(i.tolist(), j.tolist()))

@@ -1,0 +1,256 @@
+"""Run the primitive's physical simulation: emit warm moist air at a ground source and let it rise as a cumulus.
+
+The driver owns the particle buffers (allocated once, at the final particle count) and calls the compiled
+passes of ``sph`` in DFSPH order; it records every frame into a ``PrimitiveSet``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import sph
+from .neighbours import build_grid
+from .params import PrimitiveParams
+from .primitive_set import PrimitiveSet
+from .thermo import pressure_at, saturation_mixing_ratio
+
+Progress = Callable[[int, int, int], None]
+"""progress(frames_done, frames_total, particles_now)."""
+
+REST_DENSITY = 1.0
+_PERSISTENT = ("x", "y", "z", "vx", "vy", "vz", "temperature", "vapour", "cloud")
+
+
+@dataclass
+class _Particles:
+    """Structure-of-arrays buffers at full capacity; the first ``n`` entries are live."""
+
+    n: int
+    x: np.ndarray
+    y: np.ndarray
+    z: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    vz: np.ndarray
+    temperature: np.ndarray
+    vapour: np.ndarray
+    cloud: np.ndarray
+    ident: np.ndarray  # int32: the particle's number in birth order
+    # scratch, rewritten every step
+    density: np.ndarray
+    factor: np.ndarray
+    stiffness: np.ndarray
+    ax: np.ndarray
+    ay: np.ndarray
+    az: np.ndarray
+    dtemp: np.ndarray
+    dvapour: np.ndarray
+    dcloud: np.ndarray
+    cell_of: np.ndarray
+    order: np.ndarray
+
+    @classmethod
+    def allocate(cls, capacity: int) -> "_Particles":
+        floats = {name: np.zeros(capacity, np.float32) for name in (
+            *_PERSISTENT, "density", "factor", "stiffness", "ax", "ay", "az", "dtemp", "dvapour", "dcloud")}
+        ints = {name: np.zeros(capacity, np.int32) for name in ("ident", "cell_of", "order")}
+        return cls(n=0, **floats, **ints)
+
+    def live(self, name: str) -> np.ndarray:
+        return getattr(self, name)[: self.n]
+
+
+def source_layer(params: PrimitiveParams) -> np.ndarray:
+    """Horizontal offsets (k, 2) of one emitted layer: a square lattice of the particle spacing inside the disk."""
+    r = params.source_radius_m / params.spacing_m
+    m = int(math.floor(r))
+    i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1), indexing="ij")
+    inside = i * i + j * j <= r * r + 1e-9
+    return np.stack([i[inside], j[inside]], axis=1).astype(np.float64) * params.spacing_m
+
+
+def lattice_mass(spacing: float, h: float) -> float:
+    """Particle mass giving rest density 1 inside a cubic lattice of the particle spacing."""
+    m = int(math.ceil(h / spacing))
+    g = np.arange(-m, m + 1) * spacing
+    r = np.sqrt(g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2).ravel()
+    return REST_DENSITY / sum(sph.kernel(float(d), h) for d in r)
+
+
+class PrimitiveSimulation:
+    """The DFSPH simulation of one growing cumulus; ``run()`` returns its PrimitiveSet."""
+
+    def __init__(self, params: PrimitiveParams):
+        self.params = params
+        self.h = 2.0 * params.spacing_m
+        self.mass = lattice_mass(params.spacing_m, self.h)
+        self.knot_heights, self.knot_temperatures = params.sounding.knots()
+        self.rng = np.random.default_rng(params.seed)
+        self.layer = source_layer(params)
+        self.n_layers = math.ceil(params.particles / len(self.layer))
+        emission_span = (params.frames - 1) * params.frame_dt_s
+        self.layer_interval = emission_span / self.n_layers
+        self.source_speed = params.spacing_m / self.layer_interval
+        self.particles = _Particles.allocate(params.particles)
+        self.next_layer = 0
+        self.time = 0.0
+        self.vmax = self.source_speed
+        self.steps = 0
+        self.iterations = {"divergence": 0, "density": 0}
+        self.density_error_mean: list[float] = []
+        self.density_error_max: list[float] = []
+
+    # -- environment -------------------------------------------------------------------------------------
+    def environment(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Environment temperature and vapour mixing ratio at heights z (for sources, tests and plots)."""
+        s = self.params.sounding
+        te = np.interp(z, self.knot_heights, self.knot_temperatures)
+        above = z > self.knot_heights[-1]
+        slope = (self.knot_temperatures[-1] - self.knot_temperatures[-2]) / (self.knot_heights[-1] - self.knot_heights[-2])
+        te = np.where(above, self.knot_temperatures[-1] + slope * (z - self.knot_heights[-1]), te)
+        qe = np.array([s.relative_humidity * saturation_mixing_ratio(t, pressure_at(h, s.surface_pressure_Pa,
+                       s.scale_height_m)) for t, h in zip(np.atleast_1d(te), np.atleast_1d(z))])
+        return te, qe
+
+    # -- emission ----------------------------------------------------------------------------------------
+    def _emit_due(self) -> None:
+        p = self.params
+        s = p.sounding
+        while self.next_layer < self.n_layers and self.next_layer * self.layer_interval <= self.time + 1e-9:
+            parts = self.particles
+            k = min(len(self.layer), p.particles - parts.n)
+            offsets = self.layer if k == len(self.layer) else self.layer[self.rng.choice(len(self.layer), k, replace=False)]
+            jitter = self.rng.uniform(-0.05, 0.05, (k, 3)) * p.spacing_m
+            lag = self.time - self.next_layer * self.layer_interval
+            z0 = p.source_height_m + self.source_speed * lag
+            te, _ = self.environment(np.array([p.source_height_m]))
+            t_src = te[0] + p.source_excess_K
+            q_src = p.source_relative_humidity * saturation_mixing_ratio(
+                t_src, pressure_at(p.source_height_m, s.surface_pressure_Pa, s.scale_height_m))
+            sl = slice(parts.n, parts.n + k)
+            parts.x[sl] = offsets[:, 0] + jitter[:, 0]
+            parts.y[sl] = offsets[:, 1] + jitter[:, 1]
+            parts.z[sl] = z0 + jitter[:, 2]
+            parts.vx[sl] = 0.0
+            parts.vy[sl] = 0.0
+            parts.vz[sl] = self.source_speed
+            parts.temperature[sl] = t_src + self.rng.normal(0.0, p.source_noise_K, k)
+            parts.vapour[sl] = q_src
+            parts.cloud[sl] = 0.0
+            parts.ident[sl] = np.arange(parts.n, parts.n + k)
+            parts.n += k
+            self.next_layer += 1
+
+    # -- one solver step ---------------------------------------------------------------------------------
+    def step(self, dt: float) -> None:
+        p, P = self.params, self.particles
+        n = P.n
+        grid = build_grid(P.live("x"), P.live("y"), P.live("z"), self.h, P.live("cell_of"), P.live("order"))
+        order = P.live("order")
+        scratch = P.live("stiffness")  # free until the pressure solve; reused bitwise for the int32 ids
+        for name in _PERSISTENT:
+            sph.permute(P.live(name), order, scratch)
+        sph.permute(P.live("ident"), order, scratch.view(np.int32))
+        nx, ny, nz = (int(d) for d in grid.dims)
+        pos = (P.live("x"), P.live("y"), P.live("z"))
+        vel = (P.live("vx"), P.live("vy"), P.live("vz"))
+        nb = (P.live("cell_of"), nx, ny, nz, grid.cell_start)
+        density, factor, stiffness = P.live("density"), P.live("factor"), P.live("stiffness")
+        sph.density_and_factor(*pos, *nb, self.mass, self.h, density, factor)
+        self._record_density_error(density)
+        self.iterations["divergence"] += self._solve(pos, vel, nb, dt, True, p.max_divergence_error * dt)
+        thermo = (P.live("temperature"), P.live("vapour"), P.live("cloud"))
+        rates = tuple(P.live(name) for name in ("ax", "ay", "az", "dtemp", "dvapour", "dcloud"))
+        s = p.sounding
+        sph.non_pressure_rates(*pos, *vel, *thermo, *nb, self.mass, self.h, REST_DENSITY, density,
+                               p.viscosity_m2_s, p.thermal_diffusivity_m2_s, p.entrainment_per_s,
+                               p.surface_drag_per_s, self.knot_heights, self.knot_temperatures,
+                               s.relative_humidity, s.surface_pressure_Pa, s.scale_height_m, *rates)
+        sph.integrate_rates(*vel, *thermo, *rates, dt)
+        self.iterations["density"] += self._solve(pos, vel, nb, dt, False, p.max_density_error)
+        self.vmax = sph.advance(*pos, *vel, *thermo, dt, 0.5 * p.spacing_m, s.surface_pressure_Pa, s.scale_height_m)
+        self.steps += 1
+
+    def _solve(self, pos, vel, nb, dt: float, divergence: bool, tolerance: float) -> int:
+        """Iterate the DFSPH pressure solve until the mean error per particle is below ``tolerance``."""
+        P = self.particles
+        density, factor, stiffness = P.live("density"), P.live("factor"), P.live("stiffness")
+        minimum = 1 if divergence else 2
+        for iteration in range(self.params.max_iterations):
+            error = sph.pressure_stiffness(*pos, *vel, *nb, self.mass, self.h, dt, REST_DENSITY, density, factor,
+                                           divergence, stiffness) / (P.n * REST_DENSITY)
+            if error <= tolerance and iteration >= minimum:
+                return iteration
+            sph.apply_pressure(*pos, *vel, *nb, self.mass, self.h, dt, density, stiffness)
+        return self.params.max_iterations
+
+    def _record_density_error(self, density: np.ndarray) -> None:
+        """Compression actually reached after the last move: (rho - rho0) / rho0, mean and max over particles."""
+        excess = np.maximum(density / REST_DENSITY - 1.0, 0.0)
+        self.density_error_mean.append(float(excess.mean()))
+        self.density_error_max.append(float(excess.max()))
+
+    def _next_dt(self, until: float) -> float:
+        p = self.params
+        dt = min(p.cfl * p.spacing_m / max(self.vmax, 1e-6), p.max_dt_s, until - self.time)
+        if self.next_layer < self.n_layers:
+            dt = min(dt, self.next_layer * self.layer_interval - self.time)
+        return dt
+
+    # -- the whole run -----------------------------------------------------------------------------------
+    def run(self, progress: Progress | None = None) -> PrimitiveSet:
+        p = self.params
+        F, N = p.frames, p.particles
+        positions = np.full((F, N, 3), np.nan, np.float32)
+        cloud_water = np.full((F, N), np.nan, np.float32)
+        temperature = np.full((F, N), np.nan, np.float32)
+        birth = np.zeros(N, np.int32)
+        recorded = 0
+        started = time.perf_counter()
+        self._emit_due()
+        for frame in range(F):
+            frame_time = frame * p.frame_dt_s
+            while frame_time - self.time > 1e-6:
+                dt = self._next_dt(frame_time)
+                if dt > 1e-9:
+                    self.step(dt)
+                self.time += dt
+                self._emit_due()
+            P = self.particles
+            ident = P.live("ident")
+            positions[frame, ident, 0] = P.live("x")
+            positions[frame, ident, 1] = P.live("y")
+            positions[frame, ident, 2] = P.live("z")
+            cloud_water[frame, ident] = P.live("cloud")
+            temperature[frame, ident] = P.live("temperature")
+            birth[recorded:P.n] = frame
+            recorded = P.n
+            if progress is not None:
+                progress(frame + 1, F, P.n)
+        wall = time.perf_counter() - started
+        stats = {
+            "solver": "DFSPH",
+            "steps": self.steps,
+            "wall_s": wall,
+            "particle_steps": None,
+            "divergence_iterations": self.iterations["divergence"],
+            "density_iterations": self.iterations["density"],
+            "density_error_mean": float(np.mean(self.density_error_mean)) if self.density_error_mean else 0.0,
+            "density_error_mean_worst_step": max(self.density_error_mean, default=0.0),
+            "density_error_max": max(self.density_error_max, default=0.0),
+            "source_speed_m_s": self.source_speed,
+            "particle_mass": self.mass,
+            "support_radius_m": self.h,
+        }
+        return PrimitiveSet(positions=positions, cloud_water=cloud_water, temperature=temperature,
+                            birth_frame=birth, frame_dt_s=p.frame_dt_s, params=p.to_dict(), stats=stats)
+
+
+def simulate_primitive(params: PrimitiveParams | None = None, progress: Progress | None = None) -> PrimitiveSet:
+    """Build a primitive set from its parameters (the defaults give the paper's Figure 2 primitive)."""
+    return PrimitiveSimulation(params or PrimitiveParams()).run(progress)
