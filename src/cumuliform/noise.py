@@ -17,11 +17,12 @@ import math
 import numbers
 import operator
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from cumuliform.atomic import save_figure
 
 MIN_SIDE = 8
 """Smallest map side accepted by ``shape`` arguments: smaller maps have almost no frequency content."""
@@ -237,13 +238,5 @@ def save_map_png(
     ax.set_ylabel("iy")
     ax.set_title(title if title is not None else f"density map {nx}x{ny} (nx x ny)")
 
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as tmp:
-            fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
-        os.chmod(tmp_name, 0o644)  # mkstemp makes it owner-only; a picture is for everyone
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    save_figure(fig, path)
     return path

@@ -26,7 +26,6 @@ import hmac
 import json
 import math
 import os
-import secrets
 import struct
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -34,6 +33,7 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from cumuliform import __version__
+from cumuliform.atomic import atomic_output
 from cumuliform.primitive.primitive_set import PrimitiveSet
 
 __all__ = ["FORMAT_VERSION", "SUFFIX", "PrimitiveFileError", "read_primitive", "write_primitive"]
@@ -215,31 +215,6 @@ def _write_bytes(f: BinaryIO, hasher: Any, data: bytes) -> None:
     hasher.update(data)
 
 
-def _fsync_directory(directory: Path) -> None:
-    """Make the rename itself durable; not possible (nor needed) on every platform, so best effort."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _open_temp(target: Path) -> tuple[Path, BinaryIO]:
-    """Create a fresh hidden temp file beside ``target``; os.open honours the umask, unlike mkstemp."""
-    while True:
-        temp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
-        try:
-            fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-        except FileExistsError:
-            continue
-        return temp, os.fdopen(fd, "wb")
-
-
 def write_primitive(path: str | os.PathLike[str], primitive: PrimitiveSet) -> Path:
     """Write ``primitive`` to ``path`` atomically and return the path.
 
@@ -251,31 +226,17 @@ def write_primitive(path: str | os.PathLike[str], primitive: PrimitiveSet) -> Pa
     arrays = _validate(primitive)
     blob, offsets, trailer_offset = _build_header(primitive, arrays)
 
-    target.parent.mkdir(parents=True, exist_ok=True)
-    temp, f = _open_temp(target)
-    try:
-        with f:
-            hasher = hashlib.blake2b(digest_size=_DIGEST_SIZE)
-            _write_bytes(f, hasher, _PREFIX.pack(MAGIC, FORMAT_VERSION, len(blob)))
-            _write_bytes(f, hasher, blob)
-            position = _PREFIX.size + len(blob)
-            for name, disk_dtype in _ARRAY_DTYPES.items():
-                _write_bytes(f, hasher, b"\x00" * (offsets[name] - position))
-                _write_array(f, hasher, arrays[name], disk_dtype)
-                position = offsets[name] + arrays[name].size * disk_dtype.itemsize
-            assert position == trailer_offset
-            f.write(hasher.digest())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(temp, target)
-    except BaseException:
-        # Includes KeyboardInterrupt: never leave a half-written temp file behind.
-        try:
-            temp.unlink()
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_directory(target.parent)
+    with atomic_output(target) as f:
+        hasher = hashlib.blake2b(digest_size=_DIGEST_SIZE)
+        _write_bytes(f, hasher, _PREFIX.pack(MAGIC, FORMAT_VERSION, len(blob)))
+        _write_bytes(f, hasher, blob)
+        position = _PREFIX.size + len(blob)
+        for name, disk_dtype in _ARRAY_DTYPES.items():
+            _write_bytes(f, hasher, b"\x00" * (offsets[name] - position))
+            _write_array(f, hasher, arrays[name], disk_dtype)
+            position = offsets[name] + arrays[name].size * disk_dtype.itemsize
+        assert position == trailer_offset
+        f.write(hasher.digest())
     return target
 
 

@@ -19,8 +19,10 @@ import numpy as np
 class Sounding:
     """The environment: temperature at a few heights above ground, linear in between (K, m)."""
 
-    heights_m: tuple[float, ...] = (0.0, 700.0, 3200.0, 4200.0)
-    temperatures_K: tuple[float, ...] = (300.0, 293.4, 277.15, 277.9)
+    # A well-mixed boundary layer (9.4 K/km, nearly dry adiabatic), a conditionally unstable troposphere
+    # (6.5 K/km) and a stable layer (1 K/km) above 4.5 km that caps the towers.
+    heights_m: tuple[float, ...] = (0.0, 700.0, 4500.0, 6000.0)
+    temperatures_K: tuple[float, ...] = (300.0, 293.4, 268.7, 267.2)
     relative_humidity: float = 0.6
     surface_pressure_Pa: float = 100_000.0
     scale_height_m: float = 8_500.0
@@ -39,21 +41,23 @@ class PrimitiveParams:
     frame_dt_s: float = 10.0
     spacing_m: float = 50.0
     # The source: a disk on the ground that emits warm moist air in layers, one particle spacing apart.
-    source_radius_m: float = 300.0
+    source_radius_start_m: float = 200.0
+    source_radius_m: float = 450.0
     source_height_m: float = 50.0
-    source_excess_K: float = 1.5
+    source_excess_K: float = 1.0
     source_relative_humidity: float = 0.78
     source_noise_K: float = 0.3
     sounding: Sounding = field(default_factory=Sounding)
     # Transport: eddy viscosity and diffusivity between particles, entrainment of environment air at the surface.
     viscosity_m2_s: float = 20.0
     thermal_diffusivity_m2_s: float = 20.0
-    entrainment_per_s: float = 0.01
+    entrainment_per_s: float = 0.015
     surface_drag_per_s: float = 0.01
     # Solver (DFSPH): time step by CFL, average density error bound of the constant-density solve.
     cfl: float = 0.5
     max_dt_s: float = 5.0
     max_density_error: float = 1e-3
+    max_density_error_peak: float = 1e-2
     max_divergence_error: float = 1e-3
     max_iterations: int = 100
 
@@ -62,7 +66,10 @@ class PrimitiveParams:
         _check(self.frames >= 2, "frames", self.frames, "an integer >= 2")
         _check(self.frame_dt_s > 0, "frame_dt_s", self.frame_dt_s, "> 0 seconds")
         _check(self.spacing_m > 0, "spacing_m", self.spacing_m, "> 0 metres")
-        _check(self.source_radius_m >= self.spacing_m, "source_radius_m", self.source_radius_m, ">= spacing_m")
+        _check(self.source_radius_start_m >= self.spacing_m, "source_radius_start_m", self.source_radius_start_m,
+               ">= spacing_m")
+        _check(self.source_radius_m >= self.source_radius_start_m, "source_radius_m", self.source_radius_m,
+               ">= source_radius_start_m")
         _check(self.source_height_m >= 0, "source_height_m", self.source_height_m, ">= 0 metres")
         _check(0 < self.source_relative_humidity <= 1, "source_relative_humidity", self.source_relative_humidity,
                "in (0, 1]")
@@ -76,7 +83,9 @@ class PrimitiveParams:
         _check(self.max_dt_s > 0, "max_dt_s", self.max_dt_s, "> 0 seconds")
         for name in ("viscosity_m2_s", "thermal_diffusivity_m2_s", "entrainment_per_s", "surface_drag_per_s"):
             _check(getattr(self, name) >= 0, name, getattr(self, name), ">= 0")
-        _check(0 < self.max_density_error < 0.1, "max_density_error", self.max_density_error, "in (0, 0.1)")
+        for name in ("max_density_error", "max_density_error_peak", "max_divergence_error"):
+            _check(0 < getattr(self, name) < 0.1, name, getattr(self, name), "in (0, 0.1)")
+        _check(self.max_iterations >= 1, "max_iterations", self.max_iterations, "an integer >= 1")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

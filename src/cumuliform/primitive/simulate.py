@@ -23,6 +23,8 @@ Progress = Callable[[int, int, int], None]
 """progress(frames_done, frames_total, particles_now)."""
 
 REST_DENSITY = 1.0
+FACTOR_LIMIT = 4.0
+"""Cap on the DFSPH factor, in units of a full lattice neighbourhood's factor (see sph.density_and_factor)."""
 _PERSISTENT = ("x", "y", "z", "vx", "vy", "vz", "temperature", "vapour", "cloud")
 
 
@@ -65,21 +67,69 @@ class _Particles:
         return getattr(self, name)[: self.n]
 
 
-def source_layer(params: PrimitiveParams) -> np.ndarray:
-    """Horizontal offsets (k, 2) of one emitted layer: a square lattice of the particle spacing inside the disk."""
-    r = params.source_radius_m / params.spacing_m
+def disk_lattice(radius: float, spacing: float) -> np.ndarray:
+    """Horizontal offsets (k, 2) of one emitted layer: a square lattice of the particle spacing inside a disk."""
+    r = radius / spacing
     m = int(math.floor(r))
     i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1), indexing="ij")
     inside = i * i + j * j <= r * r + 1e-9
-    return np.stack([i[inside], j[inside]], axis=1).astype(np.float64) * params.spacing_m
+    return np.stack([i[inside], j[inside]], axis=1).astype(np.float64) * spacing
+
+
+@dataclass(frozen=True)
+class SourceLayer:
+    time_s: float
+    radius_m: float
+    count: int
+    speed_m_s: float
+
+
+def emission_schedule(params: PrimitiveParams) -> list[SourceLayer]:
+    """Layers emitted by the source over all but the last frame, through a disk whose radius grows linearly from
+    ``source_radius_start_m`` to ``source_radius_m`` (the cloud's root widens as it matures).
+
+    Layers leave one particle spacing apart at one inflow speed, found by bisection so that the last layer is
+    emitted by the last frame; that layer is cut so the final frame holds exactly ``params.particles``.
+    """
+    span = (params.frames - 1) * params.frame_dt_s
+
+    def layers_at(speed: float) -> list[SourceLayer]:
+        interval = params.spacing_m / speed
+        layers, total, k = [], 0, 0
+        while total < params.particles and k * interval <= span + 1e-9:
+            fraction = k * interval / span
+            radius = params.source_radius_start_m + (params.source_radius_m - params.source_radius_start_m) * fraction
+            size = len(disk_lattice(radius, params.spacing_m))
+            layers.append(SourceLayer(k * interval, radius, min(size, params.particles - total), speed))
+            total += size
+            k += 1
+        return layers if total >= params.particles else []
+
+    slow, fast = 1e-3, params.spacing_m * params.particles / span  # one particle per layer: surely enough
+    for _ in range(60):
+        middle = 0.5 * (slow + fast)
+        if layers_at(middle):
+            fast = middle
+        else:
+            slow = middle
+    return layers_at(fast)
+
+
+def _lattice_distances(spacing: float, h: float) -> np.ndarray:
+    m = int(math.ceil(h / spacing))
+    g = np.arange(-m, m + 1) * spacing
+    return np.sqrt(g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2).ravel()
 
 
 def lattice_mass(spacing: float, h: float) -> float:
     """Particle mass giving rest density 1 inside a cubic lattice of the particle spacing."""
-    m = int(math.ceil(h / spacing))
-    g = np.arange(-m, m + 1) * spacing
-    r = np.sqrt(g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2).ravel()
-    return REST_DENSITY / sum(sph.kernel(float(d), h) for d in r)
+    return REST_DENSITY / sum(sph.kernel(float(d), h) for d in _lattice_distances(spacing, h))
+
+
+def lattice_factor(spacing: float, h: float, mass: float) -> float:
+    """The DFSPH factor alpha of a particle inside a full cubic lattice (its sum of gradients vanishes)."""
+    squares = sum((mass * sph.kernel_gradient_factor(float(d), h) * d) ** 2 for d in _lattice_distances(spacing, h))
+    return REST_DENSITY / squares
 
 
 class PrimitiveSimulation:
@@ -89,17 +139,14 @@ class PrimitiveSimulation:
         self.params = params
         self.h = 2.0 * params.spacing_m
         self.mass = lattice_mass(params.spacing_m, self.h)
+        self.factor_limit = FACTOR_LIMIT * lattice_factor(params.spacing_m, self.h, self.mass)
         self.knot_heights, self.knot_temperatures = params.sounding.knots()
         self.rng = np.random.default_rng(params.seed)
-        self.layer = source_layer(params)
-        self.n_layers = math.ceil(params.particles / len(self.layer))
-        emission_span = (params.frames - 1) * params.frame_dt_s
-        self.layer_interval = emission_span / self.n_layers
-        self.source_speed = params.spacing_m / self.layer_interval
+        self.schedule = emission_schedule(params)
         self.particles = _Particles.allocate(params.particles)
         self.next_layer = 0
         self.time = 0.0
-        self.vmax = self.source_speed
+        self.vmax = self.schedule[0].speed_m_s
         self.steps = 0
         self.iterations = {"divergence": 0, "density": 0}
         self.density_error_mean: list[float] = []
@@ -121,24 +168,27 @@ class PrimitiveSimulation:
     def _emit_due(self) -> None:
         p = self.params
         s = p.sounding
-        while self.next_layer < self.n_layers and self.next_layer * self.layer_interval <= self.time + 1e-9:
+        te, _ = self.environment(np.array([p.source_height_m]))
+        t_src = te[0] + p.source_excess_K
+        q_src = p.source_relative_humidity * saturation_mixing_ratio(
+            t_src, pressure_at(p.source_height_m, s.surface_pressure_Pa, s.scale_height_m))
+        while self.next_layer < len(self.schedule) and self.schedule[self.next_layer].time_s <= self.time + 1e-6:
+            layer = self.schedule[self.next_layer]
             parts = self.particles
-            k = min(len(self.layer), p.particles - parts.n)
-            offsets = self.layer if k == len(self.layer) else self.layer[self.rng.choice(len(self.layer), k, replace=False)]
+            offsets = disk_lattice(layer.radius_m, p.spacing_m)
+            if layer.count < len(offsets):
+                offsets = offsets[self.rng.choice(len(offsets), layer.count, replace=False)]
+            k = layer.count
             jitter = self.rng.uniform(-0.05, 0.05, (k, 3)) * p.spacing_m
-            lag = self.time - self.next_layer * self.layer_interval
-            z0 = p.source_height_m + self.source_speed * lag
-            te, _ = self.environment(np.array([p.source_height_m]))
-            t_src = te[0] + p.source_excess_K
-            q_src = p.source_relative_humidity * saturation_mixing_ratio(
-                t_src, pressure_at(p.source_height_m, s.surface_pressure_Pa, s.scale_height_m))
+            # A layer due inside the last step starts where it would have got to by now.
+            z0 = p.source_height_m + layer.speed_m_s * (self.time - layer.time_s)
             sl = slice(parts.n, parts.n + k)
             parts.x[sl] = offsets[:, 0] + jitter[:, 0]
             parts.y[sl] = offsets[:, 1] + jitter[:, 1]
             parts.z[sl] = z0 + jitter[:, 2]
             parts.vx[sl] = 0.0
             parts.vy[sl] = 0.0
-            parts.vz[sl] = self.source_speed
+            parts.vz[sl] = layer.speed_m_s
             parts.temperature[sl] = t_src + self.rng.normal(0.0, p.source_noise_K, k)
             parts.vapour[sl] = q_src
             parts.cloud[sl] = 0.0
@@ -161,9 +211,9 @@ class PrimitiveSimulation:
         vel = (P.live("vx"), P.live("vy"), P.live("vz"))
         nb = (P.live("cell_of"), nx, ny, nz, grid.cell_start)
         density, factor, stiffness = P.live("density"), P.live("factor"), P.live("stiffness")
-        sph.density_and_factor(*pos, *nb, self.mass, self.h, density, factor)
+        sph.density_and_factor(*pos, *nb, self.mass, self.h, self.factor_limit, density, factor)
         self._record_density_error(density)
-        self.iterations["divergence"] += self._solve(pos, vel, nb, dt, True, p.max_divergence_error * dt)
+        self.iterations["divergence"] += self._solve(pos, vel, nb, dt, True, p.max_divergence_error)
         thermo = (P.live("temperature"), P.live("vapour"), P.live("cloud"))
         rates = tuple(P.live(name) for name in ("ax", "ay", "az", "dtemp", "dvapour", "dcloud"))
         s = p.sounding
@@ -177,14 +227,19 @@ class PrimitiveSimulation:
         self.steps += 1
 
     def _solve(self, pos, vel, nb, dt: float, divergence: bool, tolerance: float) -> int:
-        """Iterate the DFSPH pressure solve until the mean error per particle is below ``tolerance``."""
+        """Iterate a DFSPH pressure solve until the predicted relative compression is below ``tolerance`` on
+        average and below ``max_density_error_peak`` at every particle.
+
+        The peak bound matters for a cloud: most particles sit at the free surface with nothing to correct,
+        so a mean-only criterion (SPlisHSPlasH's, made for liquids under gravity) lets a few particles where
+        the updraft meets the cap compress by 30 % and then kicks them out at tens of m/s.
+        """
         P = self.particles
         density, factor, stiffness = P.live("density"), P.live("factor"), P.live("stiffness")
-        minimum = 1 if divergence else 2
         for iteration in range(self.params.max_iterations):
-            error = sph.pressure_stiffness(*pos, *vel, *nb, self.mass, self.h, dt, REST_DENSITY, density, factor,
-                                           divergence, stiffness) / (P.n * REST_DENSITY)
-            if error <= tolerance and iteration >= minimum:
+            total, worst = sph.pressure_stiffness(*pos, *vel, *nb, self.mass, self.h, dt, REST_DENSITY, density,
+                                                  factor, divergence, stiffness)
+            if total / (P.n * REST_DENSITY) <= tolerance and worst <= self.params.max_density_error_peak:
                 return iteration
             sph.apply_pressure(*pos, *vel, *nb, self.mass, self.h, dt, density, stiffness)
         return self.params.max_iterations
@@ -196,11 +251,12 @@ class PrimitiveSimulation:
         self.density_error_max.append(float(excess.max()))
 
     def _next_dt(self, until: float) -> float:
+        """CFL step, shortened so the steps to the next frame are equal: a sliver of a step left before a frame
+        boundary would make DFSPH correct old compression within microseconds, i.e. at enormous speed."""
         p = self.params
-        dt = min(p.cfl * p.spacing_m / max(self.vmax, 1e-6), p.max_dt_s, until - self.time)
-        if self.next_layer < self.n_layers:
-            dt = min(dt, self.next_layer * self.layer_interval - self.time)
-        return dt
+        dt = min(p.cfl * p.spacing_m / max(self.vmax, 1e-6), p.max_dt_s)
+        remaining = until - self.time
+        return remaining / math.ceil(remaining / dt - 1e-9)
 
     # -- the whole run -----------------------------------------------------------------------------------
     def run(self, progress: Progress | None = None) -> PrimitiveSet:
@@ -243,7 +299,7 @@ class PrimitiveSimulation:
             "density_error_mean": float(np.mean(self.density_error_mean)) if self.density_error_mean else 0.0,
             "density_error_mean_worst_step": max(self.density_error_mean, default=0.0),
             "density_error_max": max(self.density_error_max, default=0.0),
-            "source_speed_m_s": self.source_speed,
+            "source_speed_m_s": [self.schedule[0].speed_m_s, self.schedule[-1].speed_m_s],
             "particle_mass": self.mass,
             "support_radius_m": self.h,
         }

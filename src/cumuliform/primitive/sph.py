@@ -41,8 +41,12 @@ def kernel_gradient_factor(r: float, h: float) -> float:
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def density_and_factor(x, y, z, cell_of, nx, ny, nz, cell_start, mass, h, density, factor):
-    """Density rho_i = sum_j m W_ij and the DFSPH factor alpha_i = rho_i / (|sum m gradW|^2 + sum |m gradW|^2)."""
+def density_and_factor(x, y, z, cell_of, nx, ny, nz, cell_start, mass, h, factor_limit, density, factor):
+    """Density rho_i = sum_j m W_ij and the DFSPH factor alpha_i = rho_i / (|sum m gradW|^2 + sum |m gradW|^2).
+
+    alpha is capped at ``factor_limit``: two nearly coincident particles have an almost vanishing kernel gradient,
+    so the raw factor explodes and one pressure iteration would shoot them apart at hundreds of m/s.
+    """
     h2 = h * h
     for i in prange(x.shape[0]):
         rho = mass * kernel(0.0, h)
@@ -62,13 +66,13 @@ def density_and_factor(x, y, z, cell_of, nx, ny, nz, cell_start, mass, h, densit
                 g2 += f * f * r2
         density[i] = rho
         denom = gx * gx + gy * gy + gz * gz + g2
-        factor[i] = rho / denom if denom > 1e-12 else 0.0
+        factor[i] = min(rho / denom, factor_limit) if denom > 0.0 else 0.0
 
 
 @njit(cache=True, fastmath=True, parallel=True)
 def pressure_stiffness(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mass, h, dt, rest_density,
-                       density, factor, divergence_mode, stiffness) -> float:
-    """Predict each particle's compression and set its stiffness kappa; returns the summed error.
+                       density, factor, divergence_mode, stiffness) -> tuple[float, float]:
+    """Predict each particle's compression and set its stiffness kappa; returns the summed and the largest error.
 
     Density mode: error = max(rho + dt D rho/Dt - rho0, 0), kappa = error / dt^2 alpha (free surface: only
     compression is corrected). Divergence mode: error = max(D rho/Dt, 0) dt for particles with a full
@@ -76,6 +80,7 @@ def pressure_stiffness(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
     """
     h2 = h * h
     total = 0.0
+    worst = 0.0
     for i in prange(x.shape[0]):
         drho = 0.0
         for k in range(9):
@@ -93,7 +98,8 @@ def pressure_stiffness(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
             err = max(density[i] + dt * drho - rest_density, 0.0)
         stiffness[i] = err / (dt * dt) * factor[i]
         total += err
-    return total
+        worst = max(worst, err)
+    return total, worst
 
 
 @njit(cache=True, fastmath=True, parallel=True)

@@ -1,0 +1,67 @@
+"""Atomic output files: a killed run leaves either the old file or the complete new one, never a torn one."""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import BinaryIO
+
+
+def _open_temp(target: Path) -> tuple[Path, BinaryIO]:
+    """A fresh hidden temp file beside ``target`` (same file system, so the rename is atomic).
+
+    os.open honours the umask, unlike mkstemp, so outputs get ordinary permissions.
+    """
+    while True:
+        temp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
+        try:
+            fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+        except FileExistsError:
+            continue
+        return temp, os.fdopen(fd, "wb")
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make the rename itself durable; not possible (nor needed) on every platform, so best effort."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextmanager
+def atomic_output(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
+    """Yield a binary file that replaces ``path`` only when the block finishes without an exception.
+
+    Parent directories are created. On any exception (KeyboardInterrupt included) the temp file is removed
+    and ``path`` is untouched.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    temp, f = _open_temp(target)
+    try:
+        with f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(temp, target)
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    _fsync_directory(target.parent)
+
+
+def save_figure(fig, path: str | os.PathLike[str], dpi: int = 100) -> Path:
+    """Save a matplotlib figure as PNG atomically; returns the path."""
+    with atomic_output(path) as f:
+        fig.savefig(f, format="png", dpi=dpi, bbox_inches="tight")
+    return Path(path)

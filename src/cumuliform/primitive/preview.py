@@ -1,0 +1,111 @@
+"""Quick pictures of a primitive set: a strip of six frames (like paper Figure 2) and its growth curves.
+
+A projected density splat, not the real renderer: cloud water is summed along the line of sight into a
+side view, so the flat base, the rising top and the widening are easy to judge by eye.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from cumuliform.atomic import save_figure
+from cumuliform.primitive.primitive_set import PrimitiveSet
+
+SKY = np.array([0.42, 0.62, 0.86])
+PLUME = np.array([0.62, 0.70, 0.80])
+
+
+def strip_frames(primitive: PrimitiveSet, count: int = 6) -> list[int]:
+    """``count`` frames spread over the animation, the last frame always included."""
+    return [int(round(f)) for f in np.linspace(primitive.n_frames / count, primitive.n_frames - 1, count)]
+
+
+def side_view(primitive: PrimitiveSet, frame: int, extent: tuple[float, float, float, float],
+              pixels: tuple[int, int] = (160, 200)) -> np.ndarray:
+    """RGB image (rows top to bottom = high to low) of frame ``frame`` seen along +y.
+
+    White where cloud water lies along the line of sight (1 - exp(-optical depth)), a faint grey-blue where
+    only clear (sub-cloud) air particles are, sky elsewhere.
+    """
+    xmin, xmax, zmin, zmax = extent
+    pos = primitive.frame_positions(frame)
+    water = primitive.frame_cloud_water(frame)
+    ranges = [[zmin, zmax], [xmin, xmax]]
+    cloud, _, _ = np.histogram2d(pos[:, 2], pos[:, 0], bins=pixels, range=ranges, weights=water)
+    air, _, _ = np.histogram2d(pos[:, 2], pos[:, 0], bins=pixels, range=ranges)
+    cloud_alpha = 1.0 - np.exp(-cloud / 2e-3)
+    air_alpha = 0.5 * (1.0 - np.exp(-air / 4.0))
+    image = SKY * (1 - air_alpha[..., None]) + PLUME * air_alpha[..., None]
+    image = image * (1 - cloud_alpha[..., None]) + cloud_alpha[..., None]
+    return image[::-1]
+
+
+def save_strip(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:
+    """Six side views in one PNG, each labelled with its frame and particle count; returns the path."""
+    from matplotlib.figure import Figure
+
+    frames = strip_frames(primitive)
+    final = primitive.frame_positions(primitive.n_frames - 1)
+    half_width = float(np.nanmax(np.abs(final[:, 0]))) * 1.1
+    top = float(np.nanmax(final[:, 2])) * 1.05
+    extent = (-half_width, half_width, 0.0, top)
+    fig = Figure(figsize=(2.2 * len(frames), 3.2))
+    for k, frame in enumerate(frames):
+        ax = fig.add_subplot(1, len(frames), k + 1)
+        ax.imshow(side_view(primitive, frame, extent), extent=(extent[0] / 1e3, extent[1] / 1e3,
+                  extent[2] / 1e3, extent[3] / 1e3), aspect="equal", interpolation="bilinear")
+        ax.set_title(f"frame {frame}\n{primitive.count(frame):,} particles", fontsize=9)
+        ax.set_xlabel("x (km)", fontsize=8)
+        if k == 0:
+            ax.set_ylabel("height (km)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.suptitle("3D cloud primitive set (side view; white: cloud water, grey: clear rising air)", fontsize=10)
+    return save_figure(fig, path, dpi=110)
+
+
+def growth_curves(primitive: PrimitiveSet) -> dict[str, np.ndarray]:
+    """Per frame: particle count, cloud top and base heights, horizontal extent of the cloudy particles."""
+    counts = primitive.counts()
+    top = np.full(primitive.n_frames, np.nan)
+    base = np.full(primitive.n_frames, np.nan)
+    width = np.full(primitive.n_frames, np.nan)
+    for s in range(primitive.n_frames):
+        pos = primitive.frame_positions(s)
+        cloudy = primitive.frame_cloud_water(s) > CLOUDY
+        if cloudy.any():
+            p = pos[cloudy]
+            top[s] = p[:, 2].max()
+            base[s] = np.percentile(p[:, 2], 1)
+            width[s] = max(np.ptp(p[:, 0]), np.ptp(p[:, 1]))
+    return {"particles": counts, "cloud_top_m": top, "cloud_base_m": base, "cloud_width_m": width}
+
+
+CLOUDY = 1e-5
+"""Cloud water mixing ratio (kg/kg) above which a particle counts as cloud (0.01 g/kg)."""
+
+
+def save_growth_plot(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:
+    """Nf(s) and the cloud's top, base and width over frames, as a PNG; returns the path."""
+    from matplotlib.figure import Figure
+
+    curves = growth_curves(primitive)
+    frames = np.arange(primitive.n_frames)
+    fig = Figure(figsize=(9, 3.4))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.plot(frames, curves["particles"], color="k")
+    ax.set_xlabel("frame s")
+    ax.set_ylabel("particles Nf(s)")
+    ax.set_title("particles existing at each frame")
+    ax = fig.add_subplot(1, 2, 2)
+    ax.plot(frames, curves["cloud_top_m"] / 1e3, label="cloud top")
+    ax.plot(frames, curves["cloud_base_m"] / 1e3, label="cloud base (1st percentile)")
+    ax.plot(frames, curves["cloud_width_m"] / 1e3, label="cloud width", linestyle="--")
+    ax.set_xlabel("frame s")
+    ax.set_ylabel("km")
+    ax.legend(fontsize=8)
+    ax.set_title("growth of the cloud")
+    fig.tight_layout()
+    return save_figure(fig, path)
