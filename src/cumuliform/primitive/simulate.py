@@ -22,6 +22,8 @@ from .thermo import pressure_at, saturation_mixing_ratio
 Progress = Callable[[int, int, int], None]
 """progress(frames_done, frames_total, particles_now)."""
 
+SOLVER_VERSION = 1
+"""Bumped whenever a change to the solver changes its output, so cached primitive sets are rebuilt."""
 REST_DENSITY = 1.0
 FACTOR_LIMIT = 4.0
 """Cap on the DFSPH factor, in units of a full lattice neighbourhood's factor (see sph.density_and_factor)."""
@@ -135,19 +137,21 @@ def lattice_factor(spacing: float, h: float, mass: float) -> float:
 class PrimitiveSimulation:
     """The DFSPH simulation of one growing cumulus; ``run()`` returns its PrimitiveSet."""
 
-    def __init__(self, params: PrimitiveParams):
+    def __init__(self, params: PrimitiveParams, emit: bool = True):
+        """``emit=False`` starts with no source, for experiments that ``place`` particles themselves."""
         self.params = params
         self.h = 2.0 * params.spacing_m
         self.mass = lattice_mass(params.spacing_m, self.h)
         self.factor_limit = FACTOR_LIMIT * lattice_factor(params.spacing_m, self.h, self.mass)
         self.knot_heights, self.knot_temperatures = params.sounding.knots()
         self.rng = np.random.default_rng(params.seed)
-        self.schedule = emission_schedule(params)
+        self.schedule = emission_schedule(params) if emit else []
         self.particles = _Particles.allocate(params.particles)
         self.next_layer = 0
         self.time = 0.0
-        self.vmax = self.schedule[0].speed_m_s
+        self.vmax = self.schedule[0].speed_m_s if emit else 0.0
         self.steps = 0
+        self.particle_steps = 0
         self.iterations = {"divergence": 0, "density": 0}
         self.density_error_mean: list[float] = []
         self.density_error_max: list[float] = []
@@ -196,6 +200,24 @@ class PrimitiveSimulation:
             parts.n += k
             self.next_layer += 1
 
+    def place(self, positions: np.ndarray, temperature: np.ndarray, vapour: np.ndarray,
+              velocities: np.ndarray | None = None) -> None:
+        """Add particles by hand (a bubble, a block at rest); cloud water starts at zero."""
+        P = self.particles
+        k = len(positions)
+        if P.n + k > len(P.x):
+            raise ValueError(f"placing {k} particles exceeds the capacity of {len(P.x)} (params.particles)")
+        sl = slice(P.n, P.n + k)
+        P.x[sl], P.y[sl], P.z[sl] = positions[:, 0], positions[:, 1], positions[:, 2]
+        v = np.zeros((k, 3)) if velocities is None else velocities
+        P.vx[sl], P.vy[sl], P.vz[sl] = v[:, 0], v[:, 1], v[:, 2]
+        P.temperature[sl] = temperature
+        P.vapour[sl] = vapour
+        P.cloud[sl] = 0.0
+        P.ident[sl] = np.arange(P.n, P.n + k)
+        P.n += k
+        self.vmax = max(self.vmax, float(np.abs(v).max(initial=0.0)))
+
     # -- one solver step ---------------------------------------------------------------------------------
     def step(self, dt: float) -> None:
         p, P = self.params, self.particles
@@ -225,6 +247,7 @@ class PrimitiveSimulation:
         self.iterations["density"] += self._solve(pos, vel, nb, dt, False, p.max_density_error)
         self.vmax = sph.advance(*pos, *vel, *thermo, dt, 0.5 * p.spacing_m, s.surface_pressure_Pa, s.scale_height_m)
         self.steps += 1
+        self.particle_steps += n
 
     def _solve(self, pos, vel, nb, dt: float, divergence: bool, tolerance: float) -> int:
         """Iterate a DFSPH pressure solve until the predicted relative compression is below ``tolerance`` on
@@ -258,6 +281,14 @@ class PrimitiveSimulation:
         remaining = until - self.time
         return remaining / math.ceil(remaining / dt - 1e-9)
 
+    def advance_to(self, until: float) -> None:
+        """Step (CFL-limited, equal substeps) until simulated time ``until``, emitting layers as they fall due."""
+        while until - self.time > 1e-6:
+            dt = self._next_dt(until)
+            self.step(dt)
+            self.time += dt
+            self._emit_due()
+
     # -- the whole run -----------------------------------------------------------------------------------
     def run(self, progress: Progress | None = None) -> PrimitiveSet:
         p = self.params
@@ -270,13 +301,7 @@ class PrimitiveSimulation:
         started = time.perf_counter()
         self._emit_due()
         for frame in range(F):
-            frame_time = frame * p.frame_dt_s
-            while frame_time - self.time > 1e-6:
-                dt = self._next_dt(frame_time)
-                if dt > 1e-9:
-                    self.step(dt)
-                self.time += dt
-                self._emit_due()
+            self.advance_to(frame * p.frame_dt_s)
             P = self.particles
             ident = P.live("ident")
             positions[frame, ident, 0] = P.live("x")
@@ -293,13 +318,13 @@ class PrimitiveSimulation:
             "solver": "DFSPH",
             "steps": self.steps,
             "wall_s": wall,
-            "particle_steps": None,
+            "particle_steps": self.particle_steps,
             "divergence_iterations": self.iterations["divergence"],
             "density_iterations": self.iterations["density"],
             "density_error_mean": float(np.mean(self.density_error_mean)) if self.density_error_mean else 0.0,
             "density_error_mean_worst_step": max(self.density_error_mean, default=0.0),
             "density_error_max": max(self.density_error_max, default=0.0),
-            "source_speed_m_s": [self.schedule[0].speed_m_s, self.schedule[-1].speed_m_s],
+            "source_speed_m_s": self.schedule[0].speed_m_s if self.schedule else 0.0,
             "particle_mass": self.mass,
             "support_radius_m": self.h,
         }
