@@ -22,6 +22,18 @@ def test_same_seed_gives_identical_arrays_and_another_seed_differs():
     assert a.count(last) == c.count(last) == 1500
 
 
+def test_result_does_not_depend_on_the_thread_count():
+    import numba
+
+    threads = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        single = simulate_primitive(SMALL)
+    finally:
+        numba.set_num_threads(threads)
+    np.testing.assert_array_equal(single.positions, simulate_primitive(SMALL).positions)
+
+
 def test_emission_schedule_reaches_the_particle_count_at_the_last_frame():
     for params in (PrimitiveParams(), SMALL, PrimitiveParams(particles=50, frames=5)):
         layers = emission_schedule(params)

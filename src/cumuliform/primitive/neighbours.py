@@ -1,8 +1,9 @@
 """Neighbour search on a uniform voxel grid (paper section 6.2): O(N) per step, no neighbour lists.
 
-Particles are sorted by voxel each step (x fastest), so the 3x3x3 voxels around a particle form nine
-contiguous runs of the sorted arrays. Kernels loop over those runs directly; storing neighbour lists would
-cost ~160 bytes per particle, twice the paper's whole per-particle budget.
+Voxels are 1/REACH of the search radius. Particles are sorted by voxel each step (x fastest), so the
+(2 REACH + 1)^3 voxels around a particle form RUNS contiguous runs of the sorted arrays. Kernels loop over
+those runs directly; storing neighbour lists would cost ~160 bytes per particle, twice the paper's whole
+per-particle budget.
 """
 
 from __future__ import annotations
@@ -12,6 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+REACH = 1
+"""Voxels per search radius. Half-radius voxels (2) test 42 % fewer candidate pairs but were 1.6x slower here:
+the sparse cloud leaves most of their 25 runs per particle empty (benchmarks/RESULTS.md)."""
+RUNS = (2 * REACH + 1) ** 2
+"""Contiguous runs of sorted particles that cover a particle's neighbourhood."""
+
 
 @dataclass
 class VoxelGrid:
@@ -20,7 +27,7 @@ class VoxelGrid:
     origin: np.ndarray  # (3,) float64
     cell_size: float
     dims: np.ndarray  # (3,) int64: nx, ny, nz
-    cell_of: np.ndarray  # (n,) int32, voxel of each particle after sorting, non-decreasing
+    cell_of: np.ndarray  # (n,) int32, voxel of each particle (in input order until the caller permutes it)
     cell_start: np.ndarray  # (nx*ny*nz + 1,) int32
 
 
@@ -46,26 +53,34 @@ def _voxel_ids(x, y, z, ox, oy, oz, inv_cell, nx, ny, nz, out):
 
 @njit(cache=True)
 def _counting_sort(cell_of: np.ndarray, n_cells: int, cell_start: np.ndarray, order: np.ndarray) -> None:
-    """Stable counting sort: order[k] is the particle placed k-th; cell_start gets the run boundaries."""
+    """Stable counting sort: order[k] is the particle placed k-th; cell_start gets the run boundaries.
+
+    cell_start itself serves as the fill cursor (then shifted back by one voxel), so the sort needs no memory
+    beyond its 4 bytes per voxel.
+    """
     cell_start[:] = 0
     for i in range(cell_of.shape[0]):
         cell_start[cell_of[i] + 1] += 1
     for c in range(n_cells):
         cell_start[c + 1] += cell_start[c]
-    fill = cell_start[:-1].copy()
     for i in range(cell_of.shape[0]):
         c = cell_of[i]
-        order[fill[c]] = i
-        fill[c] += 1
+        order[cell_start[c]] = i
+        cell_start[c] += 1
+    for c in range(n_cells, 0, -1):
+        cell_start[c] = cell_start[c - 1]
+    cell_start[0] = 0
 
 
-def build_grid(x: np.ndarray, y: np.ndarray, z: np.ndarray, cell_size: float, cell_of: np.ndarray,
+def build_grid(x: np.ndarray, y: np.ndarray, z: np.ndarray, radius: float, cell_of: np.ndarray,
                order: np.ndarray) -> VoxelGrid:
     """Voxelise the particles' bounding box; fill ``order`` with the voxel-sorted permutation.
 
-    ``cell_of`` and ``order`` are caller-owned int32 buffers of length n (reused every step). After the caller
-    permutes its particle arrays by ``order``, ``cell_of`` (also permuted here) is non-decreasing.
+    ``cell_of`` and ``order`` are caller-owned int32 buffers of length n (reused every step). The caller
+    permutes its particle arrays, ``cell_of`` included, by ``order``; then ``cell_of`` is non-decreasing and
+    the grid's runs address the sorted arrays.
     """
+    cell_size = radius / REACH
     lo_x, lo_y, lo_z, hi_x, hi_y, hi_z = _bounds(x, y, z)
     origin = np.array([lo_x, lo_y, lo_z], np.float64)
     dims = (np.floor((np.array([hi_x, hi_y, hi_z]) - origin) / cell_size).astype(np.int64) + 1)
@@ -73,22 +88,22 @@ def build_grid(x: np.ndarray, y: np.ndarray, z: np.ndarray, cell_size: float, ce
     cell_start = np.empty(n_cells + 1, np.int32)
     _voxel_ids(x, y, z, origin[0], origin[1], origin[2], 1.0 / cell_size, dims[0], dims[1], dims[2], cell_of)
     _counting_sort(cell_of, n_cells, cell_start, order)
-    cell_of[:] = cell_of[order]
     return VoxelGrid(origin, cell_size, dims, cell_of, cell_start)
 
 
 @njit(cache=True, inline="always")
 def neighbour_run(k: int, cell: int, nx: int, ny: int, nz: int, cell_start: np.ndarray) -> tuple[int, int]:
-    """Sorted-index range [lo, hi) of the k-th (0..8) row of three voxels around ``cell``; empty if outside."""
+    """Sorted-index range [lo, hi) of the k-th (0..RUNS-1) row of voxels around ``cell``; empty if outside."""
+    width = 2 * REACH + 1
     cx = cell % nx
     cy = (cell // nx) % ny
     cz = cell // (nx * ny)
-    ry = cy + k % 3 - 1
-    rz = cz + k // 3 - 1
+    ry = cy + k % width - REACH
+    rz = cz + k // width - REACH
     if ry < 0 or ry >= ny or rz < 0 or rz >= nz:
         return 0, 0
     row = (rz * ny + ry) * nx
-    return cell_start[row + max(cx - 1, 0)], cell_start[row + min(cx + 1, nx - 1) + 1]
+    return cell_start[row + max(cx - REACH, 0)], cell_start[row + min(cx + REACH, nx - 1) + 1]
 
 
 @njit(cache=True, parallel=True)
@@ -96,7 +111,7 @@ def _count_grid(x, y, z, radius, cell_of, nx, ny, nz, cell_start, counts):
     r2 = radius * radius
     for i in prange(x.shape[0]):
         c = 0
-        for k in range(9):
+        for k in range(RUNS):
             lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
             for j in range(lo, hi):
                 d2 = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 + (z[i] - z[j]) ** 2
@@ -111,13 +126,13 @@ def neighbour_pairs(points: np.ndarray, radius: float) -> set[tuple[int, int]]:
     x, y, z = (np.ascontiguousarray(points[:, a], np.float32) for a in range(3))
     cell_of, order = np.empty(n, np.int32), np.empty(n, np.int32)
     grid = build_grid(x, y, z, radius, cell_of, order)
-    xs, ys, zs = x[order], y[order], z[order]
+    xs, ys, zs, cells = x[order], y[order], z[order], cell_of[order]
     r2 = np.float32(radius) ** 2
     pairs = set()
     nx, ny, nz = (int(d) for d in grid.dims)
     for i in range(n):
-        for k in range(9):
-            lo, hi = neighbour_run(k, int(grid.cell_of[i]), nx, ny, nz, grid.cell_start)
+        for k in range(RUNS):
+            lo, hi = neighbour_run(k, int(cells[i]), nx, ny, nz, grid.cell_start)
             for j in range(lo, hi):
                 d2 = (xs[i] - xs[j]) ** 2 + (ys[i] - ys[j]) ** 2 + (zs[i] - zs[j]) ** 2
                 if j != i and d2 < r2:
@@ -133,7 +148,8 @@ def neighbour_counts(points: np.ndarray, radius: float) -> np.ndarray:
     grid = build_grid(x, y, z, radius, cell_of, order)
     counts = np.empty(n, np.int64)
     nx, ny, nz = (int(d) for d in grid.dims)
-    _count_grid(x[order], y[order], z[order], np.float32(radius), grid.cell_of, nx, ny, nz, grid.cell_start, counts)
+    _count_grid(x[order], y[order], z[order], np.float32(radius), cell_of[order], nx, ny, nz, grid.cell_start,
+                counts)
     out = np.empty(n, np.int64)
     out[order] = counts
     return out

@@ -152,6 +152,8 @@ class PrimitiveSimulation:
         self.vmax = self.schedule[0].speed_m_s if emit else 0.0
         self.steps = 0
         self.particle_steps = 0
+        self.neighbour_passes = 0  # particle loops over neighbours, summed over steps (cost model for benchmarks)
+        self.max_voxels = 0
         self.iterations = {"divergence": 0, "density": 0}
         self.density_error_mean: list[float] = []
         self.density_error_max: list[float] = []
@@ -224,18 +226,22 @@ class PrimitiveSimulation:
         n = P.n
         grid = build_grid(P.live("x"), P.live("y"), P.live("z"), self.h, P.live("cell_of"), P.live("order"))
         order = P.live("order")
-        scratch = P.live("stiffness")  # free until the pressure solve; reused bitwise for the int32 ids
+        scratch = P.live("stiffness")  # free until the density pass; reused bitwise for the int32 ids
         for name in _PERSISTENT:
             sph.permute(P.live(name), order, scratch)
         sph.permute(P.live("ident"), order, scratch.view(np.int32))
+        sph.permute(P.live("cell_of"), order, scratch.view(np.int32))
         nx, ny, nz = (int(d) for d in grid.dims)
+        self.max_voxels = max(self.max_voxels, nx * ny * nz)
+        self.neighbour_passes += 2  # density (with the first divergence check) and non-pressure passes
         pos = (P.live("x"), P.live("y"), P.live("z"))
         vel = (P.live("vx"), P.live("vy"), P.live("vz"))
         nb = (P.live("cell_of"), nx, ny, nz, grid.cell_start)
         density, factor, stiffness = P.live("density"), P.live("factor"), P.live("stiffness")
-        sph.density_and_factor(*pos, *nb, self.mass, self.h, self.factor_limit, density, factor)
+        first = sph.density_and_factor(*pos, *vel, *nb, self.mass, self.h, dt, REST_DENSITY, self.factor_limit,
+                                       density, factor, stiffness)
         self._record_density_error(density)
-        self.iterations["divergence"] += self._solve(pos, vel, nb, dt, True, p.max_divergence_error)
+        self.iterations["divergence"] += self._solve(pos, vel, nb, dt, True, p.max_divergence_error, first)
         thermo = (P.live("temperature"), P.live("vapour"), P.live("cloud"))
         rates = tuple(P.live(name) for name in ("ax", "ay", "az", "dtemp", "dvapour", "dcloud"))
         s = p.sounding
@@ -249,29 +255,36 @@ class PrimitiveSimulation:
         self.steps += 1
         self.particle_steps += n
 
-    def _solve(self, pos, vel, nb, dt: float, divergence: bool, tolerance: float) -> int:
+    def _solve(self, pos, vel, nb, dt: float, divergence: bool, tolerance: float,
+               first: tuple[float, float] | None = None) -> int:
         """Iterate a DFSPH pressure solve until the predicted relative compression is below ``tolerance`` on
         average and below ``max_density_error_peak`` at every particle.
 
         The peak bound matters for a cloud: most particles sit at the free surface with nothing to correct,
         so a mean-only criterion (SPlisHSPlasH's, made for liquids under gravity) lets a few particles where
         the updraft meets the cap compress by 30 % and then kicks them out at tens of m/s.
+        ``first``: the errors of a stiffness pass already done (fused into the density pass).
         """
         P = self.particles
         density, factor, stiffness = P.live("density"), P.live("factor"), P.live("stiffness")
         for iteration in range(self.params.max_iterations):
-            total, worst = sph.pressure_stiffness(*pos, *vel, *nb, self.mass, self.h, dt, REST_DENSITY, density,
-                                                  factor, divergence, stiffness)
+            if iteration == 0 and first is not None:
+                total, worst = first
+            else:
+                total, worst = sph.pressure_stiffness(*pos, *vel, *nb, self.mass, self.h, dt, REST_DENSITY, density,
+                                                      factor, divergence, stiffness)
+                self.neighbour_passes += 1
             if total / (P.n * REST_DENSITY) <= tolerance and worst <= self.params.max_density_error_peak:
                 return iteration
             sph.apply_pressure(*pos, *vel, *nb, self.mass, self.h, dt, density, stiffness)
+            self.neighbour_passes += 1
         return self.params.max_iterations
 
     def _record_density_error(self, density: np.ndarray) -> None:
         """Compression actually reached after the last move: (rho - rho0) / rho0, mean and max over particles."""
-        excess = np.maximum(density / REST_DENSITY - 1.0, 0.0)
-        self.density_error_mean.append(float(excess.mean()))
-        self.density_error_max.append(float(excess.max()))
+        mean, worst = sph.compression(density, REST_DENSITY)
+        self.density_error_mean.append(mean)
+        self.density_error_max.append(worst)
 
     def _next_dt(self, until: float) -> float:
         """CFL step, shortened so the steps to the next frame are equal: a sliver of a step left before a frame
@@ -283,9 +296,11 @@ class PrimitiveSimulation:
 
     def advance_to(self, until: float) -> None:
         """Step (CFL-limited, equal substeps) until simulated time ``until``, emitting layers as they fall due."""
+        self._emit_due()
         while until - self.time > 1e-6:
             dt = self._next_dt(until)
-            self.step(dt)
+            if self.particles.n:
+                self.step(dt)
             self.time += dt
             self._emit_due()
 
@@ -299,16 +314,11 @@ class PrimitiveSimulation:
         birth = np.zeros(N, np.int32)
         recorded = 0
         started = time.perf_counter()
-        self._emit_due()
         for frame in range(F):
             self.advance_to(frame * p.frame_dt_s)
             P = self.particles
-            ident = P.live("ident")
-            positions[frame, ident, 0] = P.live("x")
-            positions[frame, ident, 1] = P.live("y")
-            positions[frame, ident, 2] = P.live("z")
-            cloud_water[frame, ident] = P.live("cloud")
-            temperature[frame, ident] = P.live("temperature")
+            sph.record_frame(P.live("ident"), P.live("x"), P.live("y"), P.live("z"), P.live("cloud"),
+                             P.live("temperature"), positions[frame], cloud_water[frame], temperature[frame])
             birth[recorded:P.n] = frame
             recorded = P.n
             if progress is not None:
@@ -319,6 +329,8 @@ class PrimitiveSimulation:
             "steps": self.steps,
             "wall_s": wall,
             "particle_steps": self.particle_steps,
+            "neighbour_passes": self.neighbour_passes,
+            "max_voxels": self.max_voxels,
             "divergence_iterations": self.iterations["divergence"],
             "density_iterations": self.iterations["density"],
             "density_error_mean": float(np.mean(self.density_error_mean)) if self.density_error_mean else 0.0,

@@ -12,7 +12,11 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .neighbours import neighbour_run
+from .neighbours import RUNS, neighbour_run
+
+CHUNK = 256
+"""Particles per parallel chunk in kernels that sum: each chunk sums serially and the chunk sums are added in
+order, so convergence decisions, and hence the whole primitive, do not depend on the thread count."""
 from .thermo import (DRY_LAPSE, GRAVITY, VIRTUAL_FACTOR, environment_temperature, pressure_at,
                      saturation_adjustment, saturation_mixing_ratio)
 
@@ -40,33 +44,56 @@ def kernel_gradient_factor(r: float, h: float) -> float:
     return -l * (1.0 - q) ** 2 / (r * h)
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _compression_error(drho, density, dt, rest_density, divergence_mode) -> float:
+    """The error a DFSPH solve drives to zero (see ``pressure_stiffness``)."""
+    if divergence_mode:
+        return max(drho, 0.0) * dt if density >= 0.9 * rest_density else 0.0
+    return max(density + dt * drho - rest_density, 0.0)
+
+
 @njit(cache=True, fastmath=True, parallel=True)
-def density_and_factor(x, y, z, cell_of, nx, ny, nz, cell_start, mass, h, factor_limit, density, factor):
-    """Density rho_i = sum_j m W_ij and the DFSPH factor alpha_i = rho_i / (|sum m gradW|^2 + sum |m gradW|^2).
+def density_and_factor(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mass, h, dt, rest_density,
+                       factor_limit, density, factor, stiffness) -> tuple[float, float]:
+    """Density rho_i = sum_j m W_ij, the DFSPH factor alpha_i = rho_i / (|sum m gradW|^2 + sum |m gradW|^2),
+    and, in the same neighbour loop, the first divergence-solve stiffness (returns its summed and largest error).
 
     alpha is capped at ``factor_limit``: two nearly coincident particles have an almost vanishing kernel gradient,
     so the raw factor explodes and one pressure iteration would shoot them apart at hundreds of m/s.
     """
     h2 = h * h
-    for i in prange(x.shape[0]):
-        rho = mass * kernel(0.0, h)
-        gx = gy = gz = 0.0
-        g2 = 0.0
-        for k in range(9):
-            lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
-            for j in range(lo, hi):
-                dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
-                r2 = dx * dx + dy * dy + dz * dz
-                if r2 >= h2 or j == i:
-                    continue
-                r = math.sqrt(r2)
-                rho += mass * kernel(r, h)
-                f = mass * kernel_gradient_factor(r, h)
-                gx += f * dx; gy += f * dy; gz += f * dz
-                g2 += f * f * r2
-        density[i] = rho
-        denom = gx * gx + gy * gy + gz * gz + g2
-        factor[i] = min(rho / denom, factor_limit) if denom > 0.0 else 0.0
+    n = x.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    totals = np.zeros(chunks)
+    worsts = np.zeros(chunks)
+    for c in prange(chunks):
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            rho = mass * kernel(0.0, h)
+            gx = gy = gz = 0.0
+            g2 = 0.0
+            drho = 0.0
+            for k in range(RUNS):
+                lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+                for j in range(lo, hi):
+                    dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
+                    r2 = dx * dx + dy * dy + dz * dz
+                    if r2 >= h2 or j == i:
+                        continue
+                    r = math.sqrt(r2)
+                    rho += mass * kernel(r, h)
+                    f = mass * kernel_gradient_factor(r, h)
+                    gx += f * dx; gy += f * dy; gz += f * dz
+                    g2 += f * f * r2
+                    drho += f * ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy + (vz[i] - vz[j]) * dz)
+            density[i] = rho
+            denom = gx * gx + gy * gy + gz * gz + g2
+            alpha = min(rho / denom, factor_limit) if denom > 0.0 else 0.0
+            factor[i] = alpha
+            err = _compression_error(drho, rho, dt, rest_density, True)
+            stiffness[i] = err / (dt * dt) * alpha
+            totals[c] += err
+            worsts[c] = max(worsts[c], err)
+    return totals.sum(), worsts.max()
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -79,27 +106,27 @@ def pressure_stiffness(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
     neighbourhood (rho >= 0.9 rho0), kappa = error / dt^2 alpha.
     """
     h2 = h * h
-    total = 0.0
-    worst = 0.0
-    for i in prange(x.shape[0]):
-        drho = 0.0
-        for k in range(9):
-            lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
-            for j in range(lo, hi):
-                dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
-                r2 = dx * dx + dy * dy + dz * dz
-                if r2 >= h2 or j == i:
-                    continue
-                f = mass * kernel_gradient_factor(math.sqrt(r2), h)
-                drho += f * ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy + (vz[i] - vz[j]) * dz)
-        if divergence_mode:
-            err = max(drho, 0.0) * dt if density[i] >= 0.9 * rest_density else 0.0
-        else:
-            err = max(density[i] + dt * drho - rest_density, 0.0)
-        stiffness[i] = err / (dt * dt) * factor[i]
-        total += err
-        worst = max(worst, err)
-    return total, worst
+    n = x.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    totals = np.zeros(chunks)
+    worsts = np.zeros(chunks)
+    for c in prange(chunks):
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            drho = 0.0
+            for k in range(RUNS):
+                lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+                for j in range(lo, hi):
+                    dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
+                    r2 = dx * dx + dy * dy + dz * dz
+                    if r2 >= h2 or j == i:
+                        continue
+                    f = mass * kernel_gradient_factor(math.sqrt(r2), h)
+                    drho += f * ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy + (vz[i] - vz[j]) * dz)
+            err = _compression_error(drho, density[i], dt, rest_density, divergence_mode)
+            stiffness[i] = err / (dt * dt) * factor[i]
+            totals[c] += err
+            worsts[c] = max(worsts[c], err)
+    return totals.sum(), worsts.max()
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -109,7 +136,7 @@ def apply_pressure(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mass, h
     for i in prange(x.shape[0]):
         ki = stiffness[i] / density[i]
         ax = ay = az = 0.0
-        for k in range(9):
+        for k in range(RUNS):
             lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
             for j in range(lo, hi):
                 dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
@@ -146,7 +173,7 @@ def non_pressure_rates(x, y, z, vx, vy, vz, temperature, vapour, cloud, cell_of,
         si = temperature[i] + DRY_LAPSE * z[i]
         lvx = lvy = lvz = 0.0
         lt = lqv = lqc = 0.0
-        for k in range(9):
+        for k in range(RUNS):
             lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
             for j in range(lo, hi):
                 dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
@@ -226,3 +253,30 @@ def permute(values, order, scratch):
         scratch[k] = values[order[k]]
     for k in prange(n):
         values[k] = scratch[k]
+
+
+@njit(cache=True, parallel=True)
+def compression(density, rest_density) -> tuple[float, float]:
+    """Mean and largest relative compression max(rho / rho0 - 1, 0) over particles (no temporaries)."""
+    n = density.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    totals = np.zeros(chunks)
+    worst = 0.0
+    for c in prange(chunks):
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            excess = max(density[i] / rest_density - 1.0, 0.0)
+            totals[c] += excess
+            worst = max(worst, excess)
+    return totals.sum() / max(n, 1), worst
+
+
+@njit(cache=True, parallel=True)
+def record_frame(ident, x, y, z, cloud, temperature, positions, cloud_water, temperatures):
+    """Scatter the live particles into one stored frame, by particle number."""
+    for k in prange(ident.shape[0]):
+        i = ident[k]
+        positions[i, 0] = x[k]
+        positions[i, 1] = y[k]
+        positions[i, 2] = z[k]
+        cloud_water[i] = cloud[k]
+        temperatures[i] = temperature[k]

@@ -1,0 +1,512 @@
+"""Water-vapour particles (SPEC section 3, paper section 5.1): generation (3)-(5), rise (6)-(9), condensation.
+
+Conventions:
+
+* Ground cell ``(ix, iy)`` of a density map ``map[iy, ix]`` (see ``noise``) covers
+  ``[ix * cell, (ix + 1) * cell) x [iy * cell, (iy + 1) * cell)`` metres; z is height above ground in metres.
+* Steps: step ``n`` is time ``t0 + n * dt``; step 0 is the generated state. A particle's *condensation step* is
+  the first step at which ``Tv < Tdp`` (step 0 if it is generated below the dew point), as in the paper's
+  pseudocode, which turns ``Tv < Tdp`` particles into condensation particles before moving them.
+* Particles are numbered cell by cell (row-major over ``(iy, ix)``); *condensation order* sorts the particles that
+  condense by (condensation step, number), so the condensation particles existing at step t are always the first
+  ``Nv(t)`` of that order: a level-1 source drawn uniformly among them is an index below ``Nv(t)``.
+
+Frame independence: ``simulate`` runs the forward pass once and keeps, every ``checkpoint_every`` steps, the
+vertical state ``(z, Uz, Tv)`` of the particles that have condensed by the end of that block (float64, 24 bytes
+per particle per checkpoint, i.e. 24 / checkpoint_every bytes per condensation particle per step: 1.5 bytes at
+the default 16). ``VapourRecord.positions(t)`` replays at most ``checkpoint_every - 1`` Euler steps from the
+nearest checkpoint with the very same float64 operations, so it returns bit for bit what the sequential run had
+at step t, in any order, in any process. Particles that have not condensed replay from their initial state.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import operator
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+MAX_PARTICLES = 2**24
+"""Largest number of vapour particles a generation may create (about 1 GB of forward-pass state), so a typo in
+Wp_max or the map size fails fast instead of exhausting memory."""
+
+HEIGHT_SPREADS = ("jitter", "paper")
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class AtmosphereParams:
+    """Every constant of equations (3)-(9); the paper leaves all but Ce and the lapse rates open.
+
+    How the defaults were chosen (a hot, humid summer afternoon with cloud base at 1 km):
+
+    * Flat base. On the dry branch Tv falls by the dry lapse Gd per metre, so a particle generated at
+      (Pvz(t0), Tv(t0)) condenses at ``z_c = Pvz(t0) + (Tv(t0) - Tdp) / Gd``. With eq. (4)-(5) z_c is the same for
+      every map value, and for every height inside [Pvz_min, Pvz_max], exactly when the initial profile is the
+      dry adiabat: ``Tv_max - Tv_min = Gd (Pvz_max - Pvz_min)``. Heights 100-500 m with Tv 30-26 C satisfy it,
+      and Tdp = 21 C (a tropical-summer surface dew point) puts the base at
+      ``z_c = 100 + (30 - 21) / 0.010 = 1000 m`` (Espy's rule 125 m/C x (30 - 21) C gives a similar 1.1 km).
+    * Buoyancy. Every dry particle has the same excess over the environment at a given height,
+      ``Tv - Te = D - (Gd - Ce) z`` with ``D = Tv_max + Gd Pvz_min - Tsl_max`` = 30 + 1 - 25 = 6 C. Eq. (6) gives
+      upward acceleration ``(Cb/m)(Tv - Te) - g``, zero at the neutral excess ``m g / Cb`` = 1 C, i.e. at
+      z_eq = (6 - 1) / 0.0036 = 1389 m. z_eq above z_c keeps every particle rising up to the cloud base
+      (otherwise only particles from low, sparse cells would get there), and makes particles of dense cells,
+      which start higher, condense first.
+    * Timing. Dry ascent is then a harmonic oscillation about z_eq with angular frequency
+      ``w = sqrt(Cb/m (Gd - Ce))``; a particle at rest at z0 reaches z_c after
+      ``arccos((z_eq - z_c) / (z_eq - z0)) / w``. Cb/m = 2.8e-5 m/s^2/C gives w = 3.2e-4 /s: the first
+      particles (from Pvz_max) condense at step 353 and the last (from Pvz_min) at step 399 with dt = 10 s,
+      matching the paper's "condensation begins around step 350" (figures 6-7). w dt = 0.003, so explicit Euler
+      is accurate. Particles arrive at the base at 0.25-0.39 m/s, hence the recorded condensation heights lie
+      in [1000, 1004] m (one step's rise above z_c) in both height modes.
+    * Gravity is an *effective* value. The model has no pressure-gradient or drag force, so the weight m g must be
+      balanced by Cb (Tv - Te) at an excess of a few degrees: with the real g = 9.81 m/s^2, Cb/m would be about
+      10 m/s^2/C, the dry oscillation period about 30 s (w dt about 2, where explicit Euler is unstable) and
+      condensed particles would e-fold their speed every 16 s. The paper's slow, hour-long development needs
+      g = (Cb/m) x 1 C = 2.8e-5 m/s^2: it stands for gravity net of the support of the surrounding air, and m
+      (which only enters as Cb/m and m g) is 1 kg.
+    """
+
+    cell_size_m: float = 50.0
+    """Side of a ground cell (m); 300 cells then span 15 km, a field of 1-2 km clouds."""
+    Wp_min: float = 0.0
+    """Vapour particles generated in a cell of density 0 (eq. 3); real values give a fractional expectation."""
+    Wp_max: float = 4.0
+    """Vapour particles generated in a cell of density 1 (eq. 3)."""
+    Pvz_min_m: float = 100.0
+    """Lowest initial height (m), given to density 0 (eq. 4)."""
+    Pvz_max_m: float = 500.0
+    """Highest initial height (m), given to density 1 (eq. 4)."""
+    Tv_min_C: float = 26.0
+    """Initial temperature at Pvz_max (C, eq. 5); Tv_max - Gd (Pvz_max - Pvz_min) keeps the base flat."""
+    Tv_max_C: float = 30.0
+    """Initial temperature at Pvz_min (C, eq. 5)."""
+    Tsl_max_C: float = 25.0
+    """Environment temperature at the ground (C, eq. 9)."""
+    Ce_C_per_km: float = 6.4
+    """Environment lapse rate (C/km, eq. 9; the paper's value)."""
+    dry_lapse_C_per_km: float = 10.0
+    """Particle lapse rate while Tv >= Tdp (C/km, eq. 8; the paper's value)."""
+    moist_lapse_C_per_km: float = 6.0
+    """Particle lapse rate once Tv < Tdp (C/km, eq. 8; the paper's value)."""
+    Tdp_C: float = 21.0
+    """Dew point threshold (C): a particle with Tv < Tdp is a condensation particle."""
+    Cb_N_per_C: float = 2.8e-5
+    """Buoyancy coefficient (N per C of excess, eq. 6); sets the ascent's time scale (see the class docstring)."""
+    m_kg: float = 1.0
+    """Particle mass (kg, eq. 6-7); only Cb/m and m g matter."""
+    g_m_s2: float = 2.8e-5
+    """Effective gravity (m/s^2, eq. 6); m g / Cb = 1 C is the excess at which a particle is neutral."""
+    dt_s: float = 10.0
+    """Time step (s, eq. 7); equals the primitive's frame dt."""
+    height_spread: Literal["jitter", "paper"] = "jitter"
+    """"paper": eq. (4) literally, one height per cell, so a cell's particles move in lockstep as one sheet;
+    "jitter" (default): eq. (4) plus a uniform offset of +-Pvz_jitter_m, truncated to [Pvz_min, Pvz_max], for the
+    spread of heights of the paper's Figure 3b. Tv(t0) follows eq. (5) from the actual height either way, so the
+    base stays flat."""
+    Pvz_jitter_m: float = 100.0
+    """Half-width of the initial-height spread of the "jitter" mode (m)."""
+    wind_u_m_s: float = 0.0
+    """Constant wind along x (m/s), an art-direction extra: the paper has none (zero x, y forces)."""
+    wind_v_m_s: float = 0.0
+    """Constant wind along y (m/s)."""
+
+    def __post_init__(self) -> None:
+        for name in _REAL_FIELDS:
+            _check_real(name, getattr(self, name))
+        _check(self.cell_size_m > 0, "cell_size_m", self.cell_size_m, "> 0 metres")
+        _check(self.Wp_min >= 0, "Wp_min", self.Wp_min, ">= 0 particles per cell")
+        _check(self.Wp_max >= self.Wp_min, "Wp_max", self.Wp_max, f">= Wp_min = {self.Wp_min!r}")
+        _check(self.Pvz_min_m >= 0, "Pvz_min_m", self.Pvz_min_m, ">= 0 metres (above the ground)")
+        _check(self.Pvz_max_m > self.Pvz_min_m, "Pvz_max_m", self.Pvz_max_m,
+               f"> Pvz_min_m = {self.Pvz_min_m!r} (eq. 5 divides by the difference)")
+        _check(self.Tv_max_C >= self.Tv_min_C, "Tv_max_C", self.Tv_max_C, f">= Tv_min_C = {self.Tv_min_C!r}")
+        for name in ("Tv_min_C", "Tv_max_C", "Tsl_max_C", "Tdp_C"):
+            _check(getattr(self, name) > -273.15, name, getattr(self, name), "> -273.15 C")
+        for name in ("Ce_C_per_km", "dry_lapse_C_per_km", "moist_lapse_C_per_km", "g_m_s2", "Pvz_jitter_m"):
+            _check(getattr(self, name) >= 0, name, getattr(self, name), ">= 0")
+        for name in ("Cb_N_per_C", "m_kg", "dt_s"):
+            _check(getattr(self, name) > 0, name, getattr(self, name), "> 0")
+        _check(isinstance(self.height_spread, str) and self.height_spread in HEIGHT_SPREADS, "height_spread",
+               self.height_spread, f"one of {HEIGHT_SPREADS}")
+
+    @property
+    def Ce_per_m(self) -> float:
+        return self.Ce_C_per_km / 1000.0
+
+    @property
+    def dry_lapse_per_m(self) -> float:
+        return self.dry_lapse_C_per_km / 1000.0
+
+    @property
+    def moist_lapse_per_m(self) -> float:
+        return self.moist_lapse_C_per_km / 1000.0
+
+    @property
+    def neutral_excess_C(self) -> float:
+        """Tv - Te at which eq. (6) gives zero force: m g / Cb."""
+        return self.m_kg * self.g_m_s2 / self.Cb_N_per_C
+
+
+_REAL_FIELDS = (
+    "cell_size_m", "Wp_min", "Wp_max", "Pvz_min_m", "Pvz_max_m", "Tv_min_C", "Tv_max_C", "Tsl_max_C",
+    "Ce_C_per_km", "dry_lapse_C_per_km", "moist_lapse_C_per_km", "Tdp_C", "Cb_N_per_C", "m_kg", "g_m_s2", "dt_s",
+    "Pvz_jitter_m", "wind_u_m_s", "wind_v_m_s",
+)
+
+
+def _check(ok: bool, name: str, value: object, expected: str) -> None:
+    if not ok:
+        raise ValueError(f"atmosphere parameter {name} = {value!r} is invalid: expected {expected}")
+
+
+def _check_real(name: str, value: object) -> None:
+    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+    _check(ok and math.isfinite(float(value)), name, value, "a finite real number")  # type: ignore[arg-type]
+
+
+def _check_seed(seed: int | np.random.SeedSequence) -> int | np.random.SeedSequence:
+    if isinstance(seed, np.random.SeedSequence):
+        return seed
+    if isinstance(seed, (bool, np.bool_)):
+        raise ValueError(f"seed must be a non-negative int or a numpy SeedSequence, got {seed!r}")
+    try:
+        value = operator.index(seed)
+    except TypeError:
+        raise ValueError(f"seed must be a non-negative int or a numpy SeedSequence, got {seed!r}") from None
+    if value < 0:
+        raise ValueError(f"seed must be a non-negative int or a numpy SeedSequence, got {seed!r}")
+    return value
+
+
+def _check_steps(name: str, value: int, low: int, high: int | None = None) -> int:
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be an int, got {value!r}")
+    try:
+        value = operator.index(value)
+    except TypeError:
+        raise ValueError(f"{name} must be an int, got {value!r}") from None
+    if value < low or (high is not None and value > high):
+        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be an int {allowed}, got {value!r}")
+    return value
+
+
+def _check_density(density: np.ndarray) -> FloatArray:
+    density = np.asarray(density, dtype=np.float64)
+    if density.ndim != 2 or density.size == 0:
+        raise ValueError(f"density map must be a non-empty 2D array map[iy, ix], got shape {density.shape}")
+    if not np.all(np.isfinite(density)) or density.min() < 0.0 or density.max() > 1.0:
+        raise ValueError("density map values must be finite and in [0, 1]")
+    return density
+
+
+# --- equations (3)-(5): generation -------------------------------------------------------------------------
+
+
+class VapourParticles(NamedTuple):
+    """Initial state of the vapour particles (velocity starts at zero vertically, at the wind horizontally)."""
+
+    x: FloatArray
+    y: FloatArray
+    z: FloatArray
+    tv: FloatArray
+    cell_ix: NDArray[np.int32]
+    cell_iy: NDArray[np.int32]
+
+
+def expected_counts(params: AtmosphereParams, density: np.ndarray) -> FloatArray:
+    """Eq. (3): Wp(ix, iy) = Wp_min + (Wp_max - Wp_min) fNoise(ix, iy), as a real number per cell."""
+    density = _check_density(density)
+    return params.Wp_min + (params.Wp_max - params.Wp_min) * density
+
+
+def initial_height(params: AtmosphereParams, density: FloatArray) -> FloatArray:
+    """Eq. (4): Pvz(t0) = Pvz_min + (Pvz_max - Pvz_min) fNoise."""
+    return params.Pvz_min_m + (params.Pvz_max_m - params.Pvz_min_m) * density
+
+
+def initial_temperature(params: AtmosphereParams, z0: FloatArray) -> FloatArray:
+    """Eq. (5): Tv(t0) = Tv_max - (Tv_max - Tv_min) (Pvz(t0) - Pvz_min) / (Pvz_max - Pvz_min)."""
+    span = params.Pvz_max_m - params.Pvz_min_m
+    return params.Tv_max_C - (params.Tv_max_C - params.Tv_min_C) * (z0 - params.Pvz_min_m) / span
+
+
+def generate(params: AtmosphereParams, density: np.ndarray, rng: np.random.Generator) -> VapourParticles:
+    """Place the vapour particles by eq. (3)-(5).
+
+    Counts: floor(Wp) plus one more with probability frac(Wp), so every cell gets floor or ceil and the expected
+    count is eq. (3) exactly (plain rounding would band a smooth map into plateaus). Positions are uniform in the
+    cell. Draws, in this order: one uniform per cell (counts), two per particle (x, y), and in "jitter" mode one
+    more per particle (height), so both height modes place the same particles at the same x, y for a seed.
+    """
+    density = _check_density(density)
+    ny, nx = density.shape
+    wp = expected_counts(params, density).ravel()
+    if math.ceil(params.Wp_max) * wp.size > MAX_PARTICLES:
+        raise ValueError(
+            f"Wp_max = {params.Wp_max!r} on a {nx}x{ny} map may create more than {MAX_PARTICLES} vapour particles")
+    whole = np.floor(wp)
+    counts = whole.astype(np.int64) + (rng.random(wp.size) < wp - whole)
+
+    cells = np.repeat(np.arange(wp.size), counts)
+    iy, ix = np.divmod(cells, nx)
+    cell = params.cell_size_m
+    offsets = rng.random((cells.size, 2))
+    x = _inside(ix * cell + offsets[:, 0] * cell, (ix + 1) * cell)
+    y = _inside(iy * cell + offsets[:, 1] * cell, (iy + 1) * cell)
+
+    f = density.ravel()[cells]
+    z = initial_height(params, f)
+    if params.height_spread == "jitter":
+        low = np.maximum(z - params.Pvz_jitter_m, params.Pvz_min_m)
+        high = np.minimum(z + params.Pvz_jitter_m, params.Pvz_max_m)
+        z = np.minimum(low + rng.random(cells.size) * (high - low), high)
+    tv = initial_temperature(params, z)
+    return VapourParticles(x, y, z, tv, ix.astype(np.int32), iy.astype(np.int32))
+
+
+def _inside(value: FloatArray, upper: FloatArray) -> FloatArray:
+    """Keep a cell coordinate below the cell's upper edge, which rounding can reach: cells are half-open."""
+    return np.where(value < upper, value, np.nextafter(upper, -np.inf))
+
+
+# --- equations (6)-(9): the rise ---------------------------------------------------------------------------
+
+
+def environment_temperature(params: AtmosphereParams, z: FloatArray) -> FloatArray:
+    """Eq. (9): Te = Tsl_max - Ce Pvz."""
+    return params.Tsl_max_C - params.Ce_per_m * z
+
+
+def condensation_height(params: AtmosphereParams, z0: FloatArray, tv0: FloatArray) -> FloatArray:
+    """Height at which a dry particle from (z0, Tv0) reaches Tdp: z0 + (Tv0 - Tdp) / Gd (1000 m by default)."""
+    return z0 + (tv0 - params.Tdp_C) / params.dry_lapse_per_m
+
+
+def euler_step(
+    params: AtmosphereParams, z: FloatArray, uz: FloatArray, tv: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One explicit Euler step of eq. (6)-(9) for the vertical state; returns new (z, Uz, Tv) arrays.
+
+    Exactly as printed: the force uses the state at t, the new position uses the OLD velocity, and the lapse
+    rate is chosen by Tv(t). Every replay goes through this function, so a subset of particles advanced on its
+    own gets the same bits as in the full run (elementwise float64 arithmetic does not depend on the batch).
+    """
+    te = params.Tsl_max_C - params.Ce_per_m * z  # eq. (9)
+    force = params.Cb_N_per_C * (tv - te) - params.m_kg * params.g_m_s2  # eq. (6)
+    uz_next = uz + params.dt_s * force / params.m_kg  # eq. (7)
+    z_next = z + params.dt_s * uz  # eq. (7), old velocity
+    lapse = np.where(tv >= params.Tdp_C, params.dry_lapse_per_m, params.moist_lapse_per_m)  # eq. (8)
+    tv_next = tv - lapse * (z_next - z)
+    return z_next, uz_next, tv_next
+
+
+def horizontal_position(params: AtmosphereParams, x0: FloatArray, y0: FloatArray, step: int) -> FloatArray:
+    """x, y at a step: with zero horizontal force eq. (7) moves at the constant wind, x0 + u (n dt), evaluated in
+    closed form so that no rounding accumulates and checkpoints need only the vertical state."""
+    elapsed = step * params.dt_s
+    return np.stack([x0 + params.wind_u_m_s * elapsed, y0 + params.wind_v_m_s * elapsed], axis=-1)
+
+
+def _replay(
+    params: AtmosphereParams, z: FloatArray, uz: FloatArray, tv: FloatArray, n: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    for _ in range(n):
+        z, uz, tv = euler_step(params, z, uz, tv)
+    return z, uz, tv
+
+
+class VapourState(NamedTuple):
+    """Particles at one step: positions (k, 3) in metres, vertical velocity (m/s), temperature (C)."""
+
+    positions: FloatArray
+    uz: FloatArray
+    tv: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class VapourRecord:
+    """The forward pass: initial state, condensation steps, per-step counts and checkpoints; arrays read-only.
+
+    Memory: 60 bytes per vapour particle (initial state, cell, condensation step, height and rank), 8 more per
+    condensation particle (its place in the order), and 24 bytes per condensation particle per checkpoint
+    (24 / checkpoint_every bytes per step: 1.5 at the default 16, against 12 for a float32 path).
+    """
+
+    params: AtmosphereParams
+    n_steps: int
+    checkpoint_every: int
+    x0: FloatArray
+    y0: FloatArray
+    z0: FloatArray
+    tv0: FloatArray
+    cell_ix: NDArray[np.int32]
+    cell_iy: NDArray[np.int32]
+    condensed_step: NDArray[np.int32]
+    """Step at which each particle became a condensation particle, -1 if it had not by n_steps."""
+    condensation_height: FloatArray
+    """Pvz at the condensation step (NaN if none): the height of the cloud base this particle marks."""
+    condensation_order: NDArray[np.int64]
+    """Particle numbers of the condensation particles sorted by (condensation step, number)."""
+    condensation_rank: NDArray[np.int64]
+    """Each particle's index in condensation_order, -1 if it never condensed."""
+    n_condensed: NDArray[np.int64]
+    """Nv(t): condensation particles existing at each step 0..n_steps (condensed at or before t)."""
+    checkpoints: tuple[FloatArray, ...]
+    """checkpoints[k]: (z, Uz, Tv) at step k * checkpoint_every of condensation_order[:len(checkpoints[k])], the
+    particles condensed by the end of block k."""
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.z0.size)
+
+    @property
+    def n_vapour(self) -> NDArray[np.int64]:
+        """Vapour particles not (yet) condensed at each step 0..n_steps."""
+        return self.n_particles - self.n_condensed
+
+    @property
+    def first_condensation_step(self) -> int:
+        """The step at which condensation begins (ts[1] of the mapping), -1 if it never does."""
+        hits = np.flatnonzero(self.n_condensed)
+        return int(hits[0]) if hits.size else -1
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (self.x0, self.y0, self.z0, self.tv0, self.cell_ix, self.cell_iy, self.condensed_step,
+                  self.condensation_height, self.condensation_order, self.condensation_rank, self.n_condensed)
+        return sum(a.nbytes for a in arrays) + self.checkpoint_nbytes
+
+    @property
+    def checkpoint_nbytes(self) -> int:
+        return sum(c.nbytes for c in self.checkpoints)
+
+    def condensation_ids(self, step: int) -> NDArray[np.int64]:
+        """Particle numbers of the Nv(t) condensation particles existing at a step, in condensation order."""
+        step = _check_steps("step", step, 0, self.n_steps)
+        return self.condensation_order[: self.n_condensed[step]]
+
+    def condensation_positions(self, step: int) -> FloatArray:
+        """Positions (Nv(t), 3) at a step of the condensation particles existing then, in condensation order:
+        the candidates for level-1 sources. At most checkpoint_every - 1 replayed steps."""
+        step = _check_steps("step", step, 0, self.n_steps)
+        count = int(self.n_condensed[step])
+        return self._from_checkpoint(step, np.arange(count)).positions
+
+    def positions(self, step: int, particles: NDArray[np.integer] | None = None) -> FloatArray:
+        """Positions (k, 3) at a step of the given particle numbers (all by default), bit-identical to the run."""
+        return self.state(step, particles).positions
+
+    def state(self, step: int, particles: NDArray[np.integer] | None = None) -> VapourState:
+        """Positions, Uz and Tv at a step; condensation particles replay from a checkpoint, the rest from t0."""
+        step = _check_steps("step", step, 0, self.n_steps)
+        if particles is None:
+            ids = np.arange(self.n_particles)
+        else:
+            ids = np.asarray(particles)
+            if ids.ndim != 1 or not np.issubdtype(ids.dtype, np.integer):
+                raise ValueError(f"particles must be a 1D array of particle numbers, got {ids.dtype} {ids.shape}")
+            if ids.size and (ids.min() < 0 or ids.max() >= self.n_particles):
+                raise ValueError(f"particle numbers must lie in [0, {self.n_particles}), got {ids.min()}..{ids.max()}")
+        block = self.checkpoints[step // self.checkpoint_every]
+        rank = self.condensation_rank[ids]
+        near = (rank >= 0) & (rank < len(block))
+        positions = np.empty((ids.size, 3))
+        uz = np.empty(ids.size)
+        tv = np.empty(ids.size)
+        if near.any():
+            part = self._from_checkpoint(step, rank[near])
+            positions[near], uz[near], tv[near] = part
+        far = ~near
+        if far.any():
+            sel = ids[far]
+            z, uz[far], tv[far] = _replay(self.params, self.z0[sel], np.zeros(sel.size), self.tv0[sel], step)
+            positions[far, :2] = horizontal_position(self.params, self.x0[sel], self.y0[sel], step)
+            positions[far, 2] = z
+        return VapourState(positions, uz, tv)
+
+    def _from_checkpoint(self, step: int, ranks: NDArray[np.int64]) -> VapourState:
+        k = step // self.checkpoint_every
+        start = self.checkpoints[k][ranks]
+        z, uz, tv = _replay(self.params, start[:, 0], start[:, 1], start[:, 2], step - k * self.checkpoint_every)
+        ids = self.condensation_order[ranks]
+        positions = np.empty((ranks.size, 3))
+        positions[:, :2] = horizontal_position(self.params, self.x0[ids], self.y0[ids], step)
+        positions[:, 2] = z
+        return VapourState(positions, uz, tv)
+
+
+def simulate(
+    params: AtmosphereParams,
+    density: np.ndarray,
+    n_steps: int,
+    seed: int | np.random.SeedSequence,
+    *,
+    checkpoint_every: int = 16,
+) -> VapourRecord:
+    """Generate the vapour particles and run the rise for n_steps; deterministic for a seed.
+
+    Each step first marks the particles with Tv < Tdp as condensation particles (recording the step and height),
+    then, in the next iteration, moves every particle, condensed or not, by eq. (6)-(9).
+    """
+    n_steps = _check_steps("n_steps", n_steps, 0)
+    every = _check_steps("checkpoint_every", checkpoint_every, 1)
+    rng = np.random.default_rng(_check_seed(seed))
+    vapour = generate(params, density, rng)
+    count = vapour.z.size
+
+    condensed_step = np.full(count, -1, dtype=np.int32)
+    height = np.full(count, np.nan)
+    n_condensed = np.zeros(n_steps + 1, dtype=np.int64)
+    chunks: list[NDArray[np.int64]] = []
+    checkpoints: list[FloatArray] = []
+    snapshot: FloatArray | None = None
+    total = 0
+    z, uz, tv = vapour.z.copy(), np.zeros(count), vapour.tv.copy()
+    for step in range(n_steps + 1):
+        if step:
+            z, uz, tv = euler_step(params, z, uz, tv)
+        if step % every == 0:
+            snapshot = np.stack([z, uz, tv], axis=1)
+        new = np.flatnonzero((condensed_step < 0) & (tv < params.Tdp_C))
+        if new.size:
+            condensed_step[new] = step
+            height[new] = z[new]
+            chunks.append(new)
+            total += new.size
+        n_condensed[step] = total
+        if step % every == every - 1 or step == n_steps:
+            order = np.concatenate(chunks) if chunks else np.zeros(0, dtype=np.int64)
+            checkpoints.append(snapshot[order])  # type: ignore[index]
+            snapshot = None
+
+    order = np.concatenate(chunks).astype(np.int64) if chunks else np.zeros(0, dtype=np.int64)
+    rank = np.full(count, -1, dtype=np.int64)
+    rank[order] = np.arange(order.size)
+    arrays = (vapour.x, vapour.y, vapour.z, vapour.tv, vapour.cell_ix, vapour.cell_iy, condensed_step, height,
+              order, rank, n_condensed, *checkpoints)
+    for array in arrays:
+        array.flags.writeable = False
+    return VapourRecord(
+        params=params,
+        n_steps=n_steps,
+        checkpoint_every=every,
+        x0=vapour.x,
+        y0=vapour.y,
+        z0=vapour.z,
+        tv0=vapour.tv,
+        cell_ix=vapour.cell_ix,
+        cell_iy=vapour.cell_iy,
+        condensed_step=condensed_step,
+        condensation_height=height,
+        condensation_order=order,
+        condensation_rank=rank,
+        n_condensed=n_condensed,
+        checkpoints=tuple(checkpoints),
+    )
