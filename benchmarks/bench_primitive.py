@@ -2,8 +2,8 @@
 
 Prints one JSON object. Goals (issue 2, 2-core machine): default primitive under 20 s (the paper: 458.2 s on a
 Pentium 4); at least half of SPlisHSPlasH's particle-steps per second; peak simulation memory (beyond the stored
-frames) at most 88 bytes per particle + 4 bytes per voxel, plus a fixed overhead that does not grow with the
-particle count (stated in the output). Compare timings only within one run: the machines are shared.
+frames) at most 88 bytes per particle + 4 bytes per voxel, everything traced included. Compare timings only
+within one run: the machines are shared.
 
     python benchmarks/bench_primitive.py                 # default primitive + peer (first run installs the peer)
     python benchmarks/bench_primitive.py --no-peer       # cumuliform only
@@ -19,11 +19,27 @@ import time
 import tracemalloc
 
 from cumuliform.primitive.params import PrimitiveParams
-from cumuliform.primitive.simulate import simulate_primitive
+import numpy as np
+
+from cumuliform.primitive.simulate import PrimitiveSimulation, simulate_primitive
 
 
-def _traced_run(params: PrimitiveParams) -> tuple[float, int, dict]:
-    """Wall seconds, traced peak bytes beyond the stored frames, and the solver's stats."""
+def warm_up() -> None:
+    """Load (or compile) every kernel before measuring: a first call's compilation allocates Python objects that
+    tracemalloc would count, and a tiny emission run never compresses enough to reach the pressure kernels."""
+    simulate_primitive(PrimitiveParams(particles=300, frames=5))
+    sim = PrimitiveSimulation(PrimitiveParams(particles=1000), emit=False)
+    g = (np.arange(10) - 4.5) * sim.params.spacing_m * 0.85
+    block = np.stack(np.meshgrid(g, g, g + 1000.0, indexing="ij"), axis=-1).reshape(-1, 3)
+    te, qe = sim.environment(block[:, 2])
+    sim.place(block, te, qe)
+    sim.step(1.0)
+
+
+def measure_cumuliform(particles: int, frames: int) -> dict:
+    """Time the default primitive and trace its peak memory beyond the stored frames."""
+    warm_up()
+    params = PrimitiveParams(particles=particles, frames=frames)
     tracemalloc.start()
     started = time.perf_counter()
     primitive = simulate_primitive(params)
@@ -32,19 +48,8 @@ def _traced_run(params: PrimitiveParams) -> tuple[float, int, dict]:
     tracemalloc.stop()
     stored = sum(a.nbytes for a in (primitive.positions, primitive.cloud_water, primitive.temperature,
                                     primitive.birth_frame))
-    return wall, peak - stored, primitive.stats | {"stored_frames_bytes": stored}
-
-
-def measure_cumuliform(particles: int, frames: int) -> dict:
-    """Time the default primitive; measure memory per particle as the slope between it and a quarter-size run,
-    so the fixed cost of the interpreter and compiled-kernel dispatchers is stated apart."""
-    simulate_primitive(PrimitiveParams(particles=300, frames=5))  # compile (or load cached kernels) first
-    wall, state, stats = _traced_run(PrimitiveParams(particles=particles, frames=frames))
-    small_n = particles // 4
-    _, small_state, small_stats = _traced_run(PrimitiveParams(particles=small_n, frames=frames))
-    per_particle = ((state - 4 * stats["max_voxels"]) - (small_state - 4 * small_stats["max_voxels"])) / (
-        particles - small_n)
-    fixed = state - 4 * stats["max_voxels"] - per_particle * particles
+    stats = primitive.stats
+    state = peak - stored
     return {
         "particles": particles,
         "frames": frames,
@@ -57,11 +62,11 @@ def measure_cumuliform(particles: int, frames: int) -> dict:
                                               / stats["steps"], 2),
         "density_error_mean": stats["density_error_mean"],
         "density_error_max": stats["density_error_max"],
+        "stored_frames_bytes": stored,
         "peak_state_bytes": state,
-        "stored_frames_bytes": stats["stored_frames_bytes"],
+        "particle_buffer_bytes_per_particle":
+            PrimitiveSimulation(PrimitiveParams(particles=1), emit=False).particles.bytes_per_particle(),
         "max_voxels": stats["max_voxels"],
-        "bytes_per_particle": round(per_particle, 2),
-        "fixed_overhead_bytes": round(fixed),
         "memory_budget_bytes": 88 * particles + 4 * stats["max_voxels"],
     }
 
@@ -77,9 +82,8 @@ def main() -> int:
     ours = measure_cumuliform(args.particles, args.frames)
     result = {"benchmark": "primitive", "cumuliform": ours, "cpu_count": os.cpu_count(),
               "goals": {"wall_s_under_20": ours["wall_s"] < 20.0,
-                        "memory_at_most_88_bytes_per_particle": ours["bytes_per_particle"] <= 88.0,
-                        "memory_within_88_per_particle_plus_4_per_voxel_plus_fixed":
-                            ours["peak_state_bytes"] <= ours["memory_budget_bytes"] + ours["fixed_overhead_bytes"]}}
+                        "memory_within_88_per_particle_plus_4_per_voxel":
+                            ours["peak_state_bytes"] <= ours["memory_budget_bytes"]}}
     if not args.no_peer:
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
         from splishsplash_peer import run_peer

@@ -6,7 +6,7 @@ import pytest
 from cumuliform.primitive.cache import cache_path, cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.preview import growth_curves
-from cumuliform.primitive.simulate import disk_lattice, emission_schedule, simulate_primitive
+from cumuliform.primitive.simulate import disk_lattice, disk_lattice_size, emission_schedule, simulate_primitive
 
 SMALL = PrimitiveParams(particles=1500, frames=40)
 
@@ -32,6 +32,12 @@ def test_result_does_not_depend_on_the_thread_count():
     finally:
         numba.set_num_threads(threads)
     np.testing.assert_array_equal(single.positions, simulate_primitive(SMALL).positions)
+
+
+def test_disk_lattice_size_counts_the_lattice():
+    radii = [50.0, 100.0, 2 ** 0.5 * 100.0, 250.0, 5 * 50.0, 449.9, 450.0] + list(np.linspace(51, 900, 300))
+    for radius in radii:
+        assert disk_lattice_size(radius, 50.0) == len(disk_lattice(radius, 50.0))
 
 
 def test_emission_schedule_reaches_the_particle_count_at_the_last_frame():

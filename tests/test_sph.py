@@ -49,7 +49,7 @@ def test_block_at_rest_in_neutral_conditions_stays_at_rest_and_incompressible():
                     + (P.z[order] - points[:, 2]) ** 2).max()
     assert moved < 0.5  # metres, in a block 500 m wide
     # Interior particles sit at the rest density: the solver's peak bound holds with margin.
-    assert max(sim.density_error_max) <= params.max_density_error_peak
+    assert sim.compression["worst"] <= params.max_density_error_peak
     assert np.median(P.density) == pytest.approx(REST_DENSITY, rel=1e-3)
 
 

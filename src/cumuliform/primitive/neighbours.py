@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
@@ -32,14 +34,18 @@ class VoxelGrid:
 
 
 @njit(cache=True)
-def _bounds(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[float, float, float, float, float, float]:
-    lo = [np.inf, np.inf, np.inf]
-    hi = [-np.inf, -np.inf, -np.inf]
+def _grid_shape(x: np.ndarray, y: np.ndarray, z: np.ndarray, cell_size: float, origin: np.ndarray,
+                dims: np.ndarray) -> None:
+    """Bounding box corner and voxel counts, written into caller arrays (no Python objects per step)."""
+    lo = np.array([np.inf, np.inf, np.inf])
+    hi = np.array([-np.inf, -np.inf, -np.inf])
     for i in range(x.shape[0]):
         lo[0] = min(lo[0], x[i]); hi[0] = max(hi[0], x[i])
         lo[1] = min(lo[1], y[i]); hi[1] = max(hi[1], y[i])
         lo[2] = min(lo[2], z[i]); hi[2] = max(hi[2], z[i])
-    return lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+    for a in range(3):
+        origin[a] = lo[a]
+        dims[a] = int(math.floor((hi[a] - lo[a]) / cell_size)) + 1
 
 
 @njit(cache=True, parallel=True)
@@ -81,10 +87,10 @@ def build_grid(x: np.ndarray, y: np.ndarray, z: np.ndarray, radius: float, cell_
     the grid's runs address the sorted arrays.
     """
     cell_size = radius / REACH
-    lo_x, lo_y, lo_z, hi_x, hi_y, hi_z = _bounds(x, y, z)
-    origin = np.array([lo_x, lo_y, lo_z], np.float64)
-    dims = (np.floor((np.array([hi_x, hi_y, hi_z]) - origin) / cell_size).astype(np.int64) + 1)
-    n_cells = int(np.prod(dims))
+    origin = np.empty(3, np.float64)
+    dims = np.empty(3, np.int64)
+    _grid_shape(x, y, z, cell_size, origin, dims)
+    n_cells = int(dims[0] * dims[1] * dims[2])
     cell_start = np.empty(n_cells + 1, np.int32)
     _voxel_ids(x, y, z, origin[0], origin[1], origin[2], 1.0 / cell_size, dims[0], dims[1], dims[2], cell_of)
     _counting_sort(cell_of, n_cells, cell_start, order)
@@ -92,12 +98,16 @@ def build_grid(x: np.ndarray, y: np.ndarray, z: np.ndarray, radius: float, cell_
 
 
 @njit(cache=True, inline="always")
-def neighbour_run(k: int, cell: int, nx: int, ny: int, nz: int, cell_start: np.ndarray) -> tuple[int, int]:
-    """Sorted-index range [lo, hi) of the k-th (0..RUNS-1) row of voxels around ``cell``; empty if outside."""
+def voxel_coords(cell: int, nx: int, ny: int) -> tuple[int, int, int]:
+    """(cx, cy, cz) of a voxel index; computed once per particle, not once per run (integer division is slow)."""
+    return cell % nx, (cell // nx) % ny, cell // (nx * ny)
+
+
+@njit(cache=True, inline="always")
+def neighbour_run(k: int, cx: int, cy: int, cz: int, nx: int, ny: int, nz: int,
+                  cell_start: np.ndarray) -> tuple[int, int]:
+    """Sorted-index range [lo, hi) of the k-th (0..RUNS-1) row of voxels around voxel (cx, cy, cz)."""
     width = 2 * REACH + 1
-    cx = cell % nx
-    cy = (cell // nx) % ny
-    cz = cell // (nx * ny)
     ry = cy + k % width - REACH
     rz = cz + k // width - REACH
     if ry < 0 or ry >= ny or rz < 0 or rz >= nz:
@@ -111,8 +121,9 @@ def _count_grid(x, y, z, radius, cell_of, nx, ny, nz, cell_start, counts):
     r2 = radius * radius
     for i in prange(x.shape[0]):
         c = 0
+        cx, cy, cz = voxel_coords(cell_of[i], nx, ny)
         for k in range(RUNS):
-            lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+            lo, hi = neighbour_run(k, cx, cy, cz, nx, ny, nz, cell_start)
             for j in range(lo, hi):
                 d2 = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2 + (z[i] - z[j]) ** 2
                 if j != i and d2 < r2:
@@ -131,8 +142,9 @@ def neighbour_pairs(points: np.ndarray, radius: float) -> set[tuple[int, int]]:
     pairs = set()
     nx, ny, nz = (int(d) for d in grid.dims)
     for i in range(n):
+        cx, cy, cz = voxel_coords(int(cells[i]), nx, ny)
         for k in range(RUNS):
-            lo, hi = neighbour_run(k, int(cells[i]), nx, ny, nz, grid.cell_start)
+            lo, hi = neighbour_run(k, cx, cy, cz, nx, ny, nz, grid.cell_start)
             for j in range(lo, hi):
                 d2 = (xs[i] - xs[j]) ** 2 + (ys[i] - ys[j]) ** 2 + (zs[i] - zs[j]) ** 2
                 if j != i and d2 < r2:

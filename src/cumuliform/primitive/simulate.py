@@ -56,14 +56,19 @@ class _Particles:
     dvapour: np.ndarray
     dcloud: np.ndarray
     cell_of: np.ndarray
-    order: np.ndarray
+    order: np.ndarray  # the voxel sort's permutation: shares dcloud's memory, free at the start of a step
 
     @classmethod
     def allocate(cls, capacity: int) -> "_Particles":
+        """80 bytes per particle in all, within the paper's 88 (11 doubles) for a solver with more state."""
         floats = {name: np.zeros(capacity, np.float32) for name in (
             *_PERSISTENT, "density", "factor", "stiffness", "ax", "ay", "az", "dtemp", "dvapour", "dcloud")}
-        ints = {name: np.zeros(capacity, np.int32) for name in ("ident", "cell_of", "order")}
-        return cls(n=0, **floats, **ints)
+        ints = {name: np.zeros(capacity, np.int32) for name in ("ident", "cell_of")}
+        return cls(n=0, **floats, **ints, order=floats["dcloud"].view(np.int32))
+
+    def bytes_per_particle(self) -> int:
+        """Bytes of buffer memory per particle of capacity (views of another buffer count once)."""
+        return sum(a.itemsize for a in vars(self).values() if isinstance(a, np.ndarray) and a.base is None)
 
     def live(self, name: str) -> np.ndarray:
         return getattr(self, name)[: self.n]
@@ -76,6 +81,13 @@ def disk_lattice(radius: float, spacing: float) -> np.ndarray:
     i, j = np.meshgrid(np.arange(-m, m + 1), np.arange(-m, m + 1), indexing="ij")
     inside = i * i + j * j <= r * r + 1e-9
     return np.stack([i[inside], j[inside]], axis=1).astype(np.float64) * spacing
+
+
+def disk_lattice_size(radius: float, spacing: float) -> int:
+    """len(disk_lattice(radius, spacing)), counted without building arrays (the schedule asks thousands of times)."""
+    r2 = (radius / spacing) ** 2 + 1e-9
+    m = int(math.floor(math.sqrt(r2)))
+    return sum(2 * int(math.floor(math.sqrt(r2 - i * i))) + 1 for i in range(-m, m + 1))
 
 
 @dataclass(frozen=True)
@@ -101,7 +113,7 @@ def emission_schedule(params: PrimitiveParams) -> list[SourceLayer]:
         while total < params.particles and k * interval <= span + 1e-9:
             fraction = k * interval / span
             radius = params.source_radius_start_m + (params.source_radius_m - params.source_radius_start_m) * fraction
-            size = len(disk_lattice(radius, params.spacing_m))
+            size = disk_lattice_size(radius, params.spacing_m)
             layers.append(SourceLayer(k * interval, radius, min(size, params.particles - total), speed))
             total += size
             k += 1
@@ -155,8 +167,7 @@ class PrimitiveSimulation:
         self.neighbour_passes = 0  # particle loops over neighbours, summed over steps (cost model for benchmarks)
         self.max_voxels = 0
         self.iterations = {"divergence": 0, "density": 0}
-        self.density_error_mean: list[float] = []
-        self.density_error_max: list[float] = []
+        self.compression = {"sum_of_means": 0.0, "worst_mean": 0.0, "worst": 0.0}  # over steps, see below
 
     # -- environment -------------------------------------------------------------------------------------
     def environment(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -283,8 +294,10 @@ class PrimitiveSimulation:
     def _record_density_error(self, density: np.ndarray) -> None:
         """Compression actually reached after the last move: (rho - rho0) / rho0, mean and max over particles."""
         mean, worst = sph.compression(density, REST_DENSITY)
-        self.density_error_mean.append(mean)
-        self.density_error_max.append(worst)
+        c = self.compression
+        c["sum_of_means"] += mean
+        c["worst_mean"] = max(c["worst_mean"], mean)
+        c["worst"] = max(c["worst"], worst)
 
     def _next_dt(self, until: float) -> float:
         """CFL step, shortened so the steps to the next frame are equal: a sliver of a step left before a frame
@@ -333,9 +346,9 @@ class PrimitiveSimulation:
             "max_voxels": self.max_voxels,
             "divergence_iterations": self.iterations["divergence"],
             "density_iterations": self.iterations["density"],
-            "density_error_mean": float(np.mean(self.density_error_mean)) if self.density_error_mean else 0.0,
-            "density_error_mean_worst_step": max(self.density_error_mean, default=0.0),
-            "density_error_max": max(self.density_error_max, default=0.0),
+            "density_error_mean": self.compression["sum_of_means"] / max(self.steps, 1),
+            "density_error_mean_worst_step": self.compression["worst_mean"],
+            "density_error_max": self.compression["worst"],
             "source_speed_m_s": self.schedule[0].speed_m_s if self.schedule else 0.0,
             "particle_mass": self.mass,
             "support_radius_m": self.h,

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .neighbours import RUNS, neighbour_run
+from .neighbours import RUNS, neighbour_run, voxel_coords
 
 CHUNK = 256
 """Particles per parallel chunk in kernels that sum: each chunk sums serially and the chunk sums are added in
@@ -61,21 +61,24 @@ def density_and_factor(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
     alpha is capped at ``factor_limit``: two nearly coincident particles have an almost vanishing kernel gradient,
     so the raw factor explodes and one pressure iteration would shoot them apart at hundreds of m/s.
     """
-    h2 = h * h
+    h2 = np.float32(h * h)
     n = x.shape[0]
     chunks = (n + CHUNK - 1) // CHUNK
     totals = np.zeros(chunks)
     worsts = np.zeros(chunks)
     for c in prange(chunks):
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            xi = x[i]; yi = y[i]; zi = z[i]
+            cx, cy, cz = voxel_coords(cell_of[i], nx, ny)
+            vxi = vx[i]; vyi = vy[i]; vzi = vz[i]
             rho = mass * kernel(0.0, h)
             gx = gy = gz = 0.0
             g2 = 0.0
             drho = 0.0
             for k in range(RUNS):
-                lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+                lo, hi = neighbour_run(k, cx, cy, cz, nx, ny, nz, cell_start)
                 for j in range(lo, hi):
-                    dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
+                    dx = xi - x[j]; dy = yi - y[j]; dz = zi - z[j]
                     r2 = dx * dx + dy * dy + dz * dz
                     if r2 >= h2 or j == i:
                         continue
@@ -84,7 +87,7 @@ def density_and_factor(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
                     f = mass * kernel_gradient_factor(r, h)
                     gx += f * dx; gy += f * dy; gz += f * dz
                     g2 += f * f * r2
-                    drho += f * ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy + (vz[i] - vz[j]) * dz)
+                    drho += f * ((vxi - vx[j]) * dx + (vyi - vy[j]) * dy + (vzi - vz[j]) * dz)
             density[i] = rho
             denom = gx * gx + gy * gy + gz * gz + g2
             alpha = min(rho / denom, factor_limit) if denom > 0.0 else 0.0
@@ -105,23 +108,26 @@ def pressure_stiffness(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
     compression is corrected). Divergence mode: error = max(D rho/Dt, 0) dt for particles with a full
     neighbourhood (rho >= 0.9 rho0), kappa = error / dt^2 alpha.
     """
-    h2 = h * h
+    h2 = np.float32(h * h)
     n = x.shape[0]
     chunks = (n + CHUNK - 1) // CHUNK
     totals = np.zeros(chunks)
     worsts = np.zeros(chunks)
     for c in prange(chunks):
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            xi = x[i]; yi = y[i]; zi = z[i]
+            cx, cy, cz = voxel_coords(cell_of[i], nx, ny)
+            vxi = vx[i]; vyi = vy[i]; vzi = vz[i]
             drho = 0.0
             for k in range(RUNS):
-                lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+                lo, hi = neighbour_run(k, cx, cy, cz, nx, ny, nz, cell_start)
                 for j in range(lo, hi):
-                    dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
+                    dx = xi - x[j]; dy = yi - y[j]; dz = zi - z[j]
                     r2 = dx * dx + dy * dy + dz * dz
                     if r2 >= h2 or j == i:
                         continue
                     f = mass * kernel_gradient_factor(math.sqrt(r2), h)
-                    drho += f * ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy + (vz[i] - vz[j]) * dz)
+                    drho += f * ((vxi - vx[j]) * dx + (vyi - vy[j]) * dy + (vzi - vz[j]) * dz)
             err = _compression_error(drho, density[i], dt, rest_density, divergence_mode)
             stiffness[i] = err / (dt * dt) * factor[i]
             totals[c] += err
@@ -132,14 +138,16 @@ def pressure_stiffness(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mas
 @njit(cache=True, fastmath=True, parallel=True)
 def apply_pressure(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mass, h, dt, density, stiffness):
     """v_i -= dt sum_j m (kappa_i / rho_i + kappa_j / rho_j) grad W_ij (symmetric, momentum conserving)."""
-    h2 = h * h
+    h2 = np.float32(h * h)
     for i in prange(x.shape[0]):
+        xi = x[i]; yi = y[i]; zi = z[i]
+        cx, cy, cz = voxel_coords(cell_of[i], nx, ny)
         ki = stiffness[i] / density[i]
         ax = ay = az = 0.0
         for k in range(RUNS):
-            lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+            lo, hi = neighbour_run(k, cx, cy, cz, nx, ny, nz, cell_start)
             for j in range(lo, hi):
-                dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
+                dx = xi - x[j]; dy = yi - y[j]; dz = zi - z[j]
                 r2 = dx * dx + dy * dy + dz * dz
                 if r2 >= h2 or j == i:
                     continue
@@ -167,23 +175,26 @@ def non_pressure_rates(x, y, z, vx, vy, vz, temperature, vapour, cloud, cell_of,
     - buoyancy g (T_v - T_ve) / T_ve minus the weight of cloud water (Boussinesq: gravity and the environment's
       hydrostatic pressure cancel, so a neutral parcel feels nothing).
     """
-    h2 = h * h
+    h2 = np.float32(h * h)
     eps = 0.01 * h2
     for i in prange(x.shape[0]):
+        xi = x[i]; yi = y[i]; zi = z[i]
+        cx, cy, cz = voxel_coords(cell_of[i], nx, ny)
+        vxi = vx[i]; vyi = vy[i]; vzi = vz[i]
         si = temperature[i] + DRY_LAPSE * z[i]
         lvx = lvy = lvz = 0.0
         lt = lqv = lqc = 0.0
         for k in range(RUNS):
-            lo, hi = neighbour_run(k, cell_of[i], nx, ny, nz, cell_start)
+            lo, hi = neighbour_run(k, cx, cy, cz, nx, ny, nz, cell_start)
             for j in range(lo, hi):
-                dx = x[i] - x[j]; dy = y[i] - y[j]; dz = z[i] - z[j]
+                dx = xi - x[j]; dy = yi - y[j]; dz = zi - z[j]
                 r2 = dx * dx + dy * dy + dz * dz
                 if r2 >= h2 or j == i:
                     continue
                 volume_gradient = mass / density[j] * kernel_gradient_factor(math.sqrt(r2), h)
                 # r . grad W / (r^2 + eps): negative, the Laplacian weight.
                 w = volume_gradient * r2 / (r2 + eps)
-                vdotr = ((vx[i] - vx[j]) * dx + (vy[i] - vy[j]) * dy + (vz[i] - vz[j]) * dz) / (r2 + eps)
+                vdotr = ((vxi - vx[j]) * dx + (vyi - vy[j]) * dy + (vzi - vz[j]) * dz) / (r2 + eps)
                 f = volume_gradient * vdotr
                 lvx += f * dx; lvy += f * dy; lvz += f * dz
                 sj = temperature[j] + DRY_LAPSE * z[j]
