@@ -23,24 +23,48 @@ def strip_frames(primitive: PrimitiveSet, count: int = 6) -> list[int]:
     return [int(round(f)) for f in np.linspace(primitive.n_frames / count, primitive.n_frames - 1, count)]
 
 
+def _gaussian_blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Separable Gaussian blur: each particle becomes a soft blob about one particle spacing wide."""
+    radius = max(1, int(3 * sigma_px))
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_px) ** 2)
+    taps /= taps.sum()
+    image = np.apply_along_axis(np.convolve, 0, image, taps, mode="same")
+    return np.apply_along_axis(np.convolve, 1, image, taps, mode="same")
+
+
 def side_view(primitive: PrimitiveSet, frame: int, extent: tuple[float, float, float, float],
-              pixels: tuple[int, int] = (160, 200)) -> np.ndarray:
+              pixels: tuple[int, int] = (200, 160), spacing_m: float = 50.0) -> np.ndarray:
     """RGB image (rows top to bottom = high to low) of frame ``frame`` seen along +y.
 
-    White where cloud water lies along the line of sight (1 - exp(-optical depth)), a faint grey-blue where
-    only clear (sub-cloud) air particles are, sky elsewhere.
+    Cloud water summed along the line of sight and blurred by the particle spacing is an optical depth: white
+    where it is thick (1 - exp(-tau)), a faint grey-blue where only clear (sub-cloud) air particles are, sky
+    elsewhere. The optical-depth scale is fixed per primitive so frames compare.
     """
     xmin, xmax, zmin, zmax = extent
     pos = primitive.frame_positions(frame)
     water = primitive.frame_cloud_water(frame)
     ranges = [[zmin, zmax], [xmin, xmax]]
+    sigma = 0.5 * spacing_m / ((xmax - xmin) / pixels[1])
     cloud, _, _ = np.histogram2d(pos[:, 2], pos[:, 0], bins=pixels, range=ranges, weights=water)
     air, _, _ = np.histogram2d(pos[:, 2], pos[:, 0], bins=pixels, range=ranges)
-    cloud_alpha = 1.0 - np.exp(-cloud / 2e-3)
-    air_alpha = 0.5 * (1.0 - np.exp(-air / 4.0))
+    cloud, air = _gaussian_blur(cloud, sigma), _gaussian_blur(air, sigma)
+    reference = _optical_reference(primitive, extent, pixels)
+    cloud_alpha = 1.0 - np.exp(-2.5 * cloud / reference)
+    air_alpha = 0.45 * (1.0 - np.exp(-air / max(air.max(), 1e-9) * 4.0))
     image = SKY * (1 - air_alpha[..., None]) + PLUME * air_alpha[..., None]
     image = image * (1 - cloud_alpha[..., None]) + cloud_alpha[..., None]
     return image[::-1]
+
+
+def _optical_reference(primitive: PrimitiveSet, extent, pixels) -> float:
+    """Cloud water per pixel that counts as optical depth ~1: a high percentile of the last frame's columns."""
+    pos = primitive.frame_positions(primitive.n_frames - 1)
+    water = primitive.frame_cloud_water(primitive.n_frames - 1)
+    xmin, xmax, zmin, zmax = extent
+    cloud, _, _ = np.histogram2d(pos[:, 2], pos[:, 0], bins=pixels, range=[[zmin, zmax], [xmin, xmax]],
+                                 weights=water)
+    positive = cloud[cloud > 0]
+    return float(np.percentile(positive, 90)) if positive.size else 1.0
 
 
 def save_strip(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:
@@ -55,7 +79,8 @@ def save_strip(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:
     fig = Figure(figsize=(2.2 * len(frames), 3.2))
     for k, frame in enumerate(frames):
         ax = fig.add_subplot(1, len(frames), k + 1)
-        ax.imshow(side_view(primitive, frame, extent), extent=(extent[0] / 1e3, extent[1] / 1e3,
+        spacing = float(primitive.params.get("spacing_m", 50.0))
+        ax.imshow(side_view(primitive, frame, extent, spacing_m=spacing), extent=(extent[0] / 1e3, extent[1] / 1e3,
                   extent[2] / 1e3, extent[3] / 1e3), aspect="equal", interpolation="bilinear")
         ax.set_title(f"frame {frame}\n{primitive.count(frame):,} particles", fontsize=9)
         ax.set_xlabel("x (km)", fontsize=8)
