@@ -1,13 +1,30 @@
 """Recursive mapping of the primitive set (SPEC section 4, paper section 5.2): genealogy (12)-(16), frames (10)-(11).
 
-Work in progress: the parameters are fixed here so the scene schema can build them.
+One cheap forward pass (``build_genealogy``) decides everything random: for every copy of the primitive its
+level, its source (a condensation particle for level 1, a particle of a parent copy for level L >= 2), its start
+step t0, speed A and size R. After that the cloud particles of any step are a pure function of the genealogy,
+the primitive set and the vapour record (``CloudMapper.cloud_particles``): steps can be evaluated in any order,
+alone, or in other processes, with the same bytes.
+
+Clocks: t counts hybrid-simulation steps; s = A (t - t0) is the primitive's frame (the two share dt). A copy at
+fractional s interpolates linearly between the primitive's frames floor(s) and floor(s) + 1 and has the
+Nf(floor(s)) particles born by then; past the primitive's last frame it holds that frame (the cloud stays, and
+keeps moving with its source).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Literal
+
+import numpy as np
+from numba import njit, prange
+
+from cumuliform.atmosphere import VapourRecord
+from cumuliform.primitive.preview import growth_curves
+from cumuliform.primitive.primitive_set import PrimitiveSet
 
 COUNT_RULES = ("primitives", "literal")
 
@@ -71,3 +88,300 @@ class MappingParams:
 def _check(ok: bool, name: str, value: object, expected: str) -> None:
     if not ok:
         raise ValueError(f"mapping parameter {name} = {value!r} is invalid: expected {expected}")
+
+
+class MappingError(ValueError):
+    """A scene whose mapping cannot be evaluated (e.g. the literal count rule exploding past the particle cap)."""
+
+
+MAX_CLOUD_PARTICLES = 400_000_000
+"""Refuse genealogies whose last step would hold more cloud particles than this (about 5 GB of float32
+positions): the literal reading of eq. (13) reaches it within two levels."""
+
+
+@dataclass(frozen=True)
+class PrimitiveFrames:
+    """The primitive as the mapping sees it: positions relative to its anchor, counts per frame.
+
+    The anchor is the centre of the primitive's cloud base (its source on the ground, lifted to the median height
+    of the cloud base), so a copy's base sits on its source particle: level-1 copies stand on the condensation
+    level, which keeps the field's bases flat.
+    """
+
+    positions: np.ndarray  # (F, N, 3) float32, metres, relative to the source on the ground (memory-mapped)
+    counts: np.ndarray  # (F,) int64: Nf(s)
+    anchor: np.ndarray  # (3,) float32
+
+    @classmethod
+    def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
+        base = growth_curves(primitive)["cloud_base_m"]
+        later = base[primitive.n_frames // 2:]
+        height = float(np.nanmedian(later)) if np.isfinite(later).any() else 0.0
+        return cls(primitive.positions, primitive.counts(), np.array([0.0, 0.0, height], np.float32))
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.counts[-1])
+
+    def frame_of(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(f0, f1, w) for fractional frames s: interpolate f0 -> f1 by w; held at the last frame past the end."""
+        s = np.clip(np.asarray(s, np.float64), 0.0, self.n_frames - 1)
+        f0 = np.floor(s).astype(np.int64)
+        f1 = np.minimum(f0 + 1, self.n_frames - 1)
+        return f0, f1, (s - f0).astype(np.float32)
+
+    def count_at(self, s: np.ndarray) -> np.ndarray:
+        """Nf at fractional frames s (the particles born by floor(s))."""
+        return self.counts[self.frame_of(s)[0]]
+
+    def particle_positions(self, particles: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Anchored positions (k, 3) of primitive particles ``particles`` at fractional frames ``s`` (one each)."""
+        f0, f1, w = self.frame_of(s)
+        p0 = self.positions[f0, particles]
+        p1 = self.positions[f1, particles]
+        return p0 + w[:, None] * (p1 - p0) - self.anchor
+
+
+@dataclass(frozen=True)
+class Genealogy:
+    """Every mapped copy, in order of selection (so parents precede children); arrays indexed by copy id."""
+
+    level: np.ndarray  # (C,) int8, 1-based
+    parent: np.ndarray  # (C,) int32: level 1: the condensation rank of the source; else the parent copy id
+    parent_particle: np.ndarray  # (C,) int32: the parent copy's primitive particle (-1 for level 1)
+    t0: np.ndarray  # (C,) int32: selection step
+    speed: np.ndarray  # (C,) float32: A of eq. (16)
+    size: np.ndarray  # (C,) float32: R of eq. (16)
+    cell: np.ndarray  # (C, 2) int32: ground cell (ix, iy) under the source at selection
+    n_steps: int
+    first_condensation_step: int
+    max_level_reached: np.ndarray  # (n_steps + 1,) int8: Lmax at each step
+    cloud_counts: np.ndarray  # (n_steps + 1, levels) int64: Nc[L](t)
+    copy_counts: np.ndarray  # (n_steps + 1, levels) int64: copies of level L selected by t
+
+    @property
+    def n_copies(self) -> int:
+        return int(self.level.size)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.level, self.parent, self.parent_particle, self.t0, self.speed,
+                                      self.size, self.cell, self.max_level_reached, self.cloud_counts,
+                                      self.copy_counts))
+
+
+@dataclass
+class CloudFrame:
+    """The cloud particles of one step: positions, and which copy each run of particles belongs to."""
+
+    step: int
+    positions: np.ndarray  # (n, 3) float32, metres
+    copies: np.ndarray  # (k,) int64: copy ids present, in output order
+    offsets: np.ndarray  # (k + 1,) int64: particles of copies[c] are positions[offsets[c]:offsets[c + 1]]
+    genealogy: Genealogy = field(repr=False)
+
+    @property
+    def copy_id(self) -> np.ndarray:
+        """Copy id of every particle (computed on request: the frame itself stores 12 bytes per particle)."""
+        return np.repeat(self.copies, np.diff(self.offsets)).astype(np.int32)
+
+    @property
+    def level(self) -> np.ndarray:
+        """Recursion level of every particle (computed on request)."""
+        return np.repeat(self.genealogy.level[self.copies], np.diff(self.offsets))
+
+    def count_per_level(self, levels: int) -> np.ndarray:
+        counts = np.zeros(levels, np.int64)
+        np.add.at(counts, self.genealogy.level[self.copies] - 1, np.diff(self.offsets))
+        return counts
+
+
+def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: VapourRecord,
+                     primitive: PrimitiveFrames) -> np.ndarray:
+    """Positions (k, 3) at step t of the sources of ``copies`` (eq. 12), float64.
+
+    Level 1: the condensation particle's path, replayed from the vapour record. Level L >= 2: the parent copy's
+    particle, i.e. the parent's own source plus R_parent times that primitive particle at the parent's s (eq. 10).
+    """
+    copies = np.asarray(copies, np.int64)
+    out = np.empty((copies.size, 3))
+    first = genealogy.level[copies] == 1
+    if first.any():
+        out[first] = record.positions(t, record.condensation_order[genealogy.parent[copies[first]]])
+    deeper = ~first
+    if deeper.any():
+        children = copies[deeper]
+        parents = genealogy.parent[children].astype(np.int64)
+        s = genealogy.speed[parents] * (t - genealogy.t0[parents])
+        offset = primitive.particle_positions(genealogy.parent_particle[children], s)
+        out[deeper] = source_positions(t, parents, genealogy, record, primitive) + genealogy.size[parents, None] * offset
+    return out
+
+
+_COLUMNS = {"level": np.int8, "parent": np.int32, "parent_particle": np.int32, "t0": np.int32,
+            "speed": np.float32, "size": np.float32}
+
+
+class _Copies:
+    """The genealogy's columns while the forward pass appends to them (arrays rebuilt only after a change)."""
+
+    def __init__(self) -> None:
+        self._lists: dict[str, list] = {name: [] for name in (*_COLUMNS, "cell")}
+        self._arrays: dict[str, np.ndarray] | None = None
+
+    def add(self, **columns: np.ndarray) -> None:
+        for name, values in columns.items():
+            self._lists[name].extend(np.asarray(values).tolist())
+        self._arrays = None
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self._arrays is None:
+            self._arrays = {name: np.asarray(self._lists[name], dtype) for name, dtype in _COLUMNS.items()}
+            self._arrays["cell"] = np.asarray(self._lists["cell"], np.int32).reshape(-1, 2)
+        return self._arrays
+
+    def genealogy(self, n_steps: int, first_condensation_step: int, max_level_reached: np.ndarray,
+                  cloud_counts: np.ndarray, copy_counts: np.ndarray) -> Genealogy:
+        return Genealogy(**self.arrays, n_steps=n_steps, first_condensation_step=first_condensation_step,
+                         max_level_reached=max_level_reached, cloud_counts=cloud_counts, copy_counts=copy_counts)
+
+
+def build_genealogy(params: MappingParams, record: VapourRecord, primitive: PrimitiveFrames, density: np.ndarray,
+                    cell_size_m: float, progress: Callable[[int, int], None] | None = None) -> Genealogy:
+    """The forward pass of the paper's pseudocode (lines 9-37), recording every copy it maps.
+
+    At each step t, for each level L <= Lmax whose window [ts[L], te[L]] holds t, new sources are selected until
+    G[L](t) of eq. (13) have been (floor of it): level 1 among the Nv(t) condensation particles, level L among the
+    Nc[L-1](t) cloud particles of level L - 1 (uniformly, eq. 15). Lmax grows when level-Lmax particles appear.
+    """
+    rng = np.random.default_rng(params.seed)
+    n_steps, levels = record.n_steps, params.max_level
+    ny, nx = density.shape
+    ts1 = record.first_condensation_step
+    copies = _Copies()
+    selected = np.zeros(levels + 1, np.int64)
+    cloud_counts = np.zeros((n_steps + 1, levels), np.int64)
+    copy_counts = np.zeros((n_steps + 1, levels), np.int64)
+    max_level_reached = np.zeros(n_steps + 1, np.int8)
+    lmax = 1
+
+    def particles_now(t: int) -> np.ndarray:
+        """Nf(A (t - t0)) of every copy selected so far (those selected at t have their frame-0 particles)."""
+        a = copies.arrays
+        return primitive.count_at(a["speed"] * (t - a["t0"]))
+
+    for t in range(n_steps + 1):
+        counts = particles_now(t)
+        for level in range(1, lmax + 1):
+            start = ts1 + (level - 1) * params.level_delay_steps
+            if ts1 < 0 or not start <= t <= start + params.window(level):
+                continue
+            if level == 1:
+                pool = int(record.n_condensed[t])
+                target = math.floor(params.ratio(1) * pool)
+            else:
+                candidates = np.flatnonzero(copies.arrays["level"] == level - 1)
+                pool = int(counts[candidates].sum())
+                scale = pool / primitive.n_particles if params.count_rule == "primitives" else pool
+                target = math.floor(params.ratio(level) * scale)
+            new = target - selected[level]
+            if new <= 0 or pool == 0:
+                continue
+            draws = rng.integers(0, pool, new)
+            if level == 1:
+                parents, parent_particles = draws, np.full(new, -1)
+                sources = record.positions(t, record.condensation_order[draws])
+            else:
+                cumulative = np.cumsum(counts[candidates])
+                which = np.searchsorted(cumulative, draws, side="right")
+                parents = candidates[which]
+                parent_particles = draws - (cumulative[which] - counts[parents])
+                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts)
+                s = genealogy.speed[parents] * (t - genealogy.t0[parents])
+                sources = (source_positions(t, parents, genealogy, record, primitive)
+                           + genealogy.size[parents, None] * primitive.particle_positions(parent_particles, s))
+            ix = np.clip(np.floor(sources[:, 0] / cell_size_m).astype(np.int64), 0, nx - 1)
+            iy = np.clip(np.floor(sources[:, 1] / cell_size_m).astype(np.int64), 0, ny - 1)
+            f = density[iy, ix]
+            copies.add(level=np.full(new, level), parent=parents, parent_particle=parent_particles,
+                       t0=np.full(new, t), speed=1.0 + params.speed_scale * f, size=params.size_scale * f,
+                       cell=np.stack([ix, iy], axis=1))
+            selected[level] += new
+            counts = particles_now(t)
+        level_of = copies.arrays["level"]
+        cloud_counts[t] = np.bincount(level_of - 1, weights=counts, minlength=levels)[:levels] if counts.size else 0
+        copy_counts[t] = selected[1:]
+        if lmax < levels and cloud_counts[t, lmax - 1] > 0:
+            lmax += 1
+        max_level_reached[t] = lmax
+        if cloud_counts[t].sum() > MAX_CLOUD_PARTICLES:
+            raise MappingError(
+                f"the mapping would exceed {MAX_CLOUD_PARTICLES:,} cloud particles at step {t} "
+                f"(count_rule = {params.count_rule!r}); lower selection_ratio or max_level")
+        if progress is not None:
+            progress(t + 1, n_steps + 1)
+    return copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts)
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, out):
+    """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor) for i < counts[c].
+
+    ``out`` is flat (3 n,): flat indexing of the output measured twice as fast as out[k, a] here.
+    """
+    for c in prange(counts.shape[0]):
+        a = positions[f0[c]]
+        b = positions[f1[c]]
+        wc = w[c]
+        r = sizes[c]
+        sx = sources[c, 0] - r * anchor[0]
+        sy = sources[c, 1] - r * anchor[1]
+        sz = sources[c, 2] - r * anchor[2]
+        base = 3 * offsets[c]
+        for i in range(counts[c]):
+            k = base + 3 * i
+            out[k] = sx + r * (a[i, 0] + wc * (b[i, 0] - a[i, 0]))
+            out[k + 1] = sy + r * (a[i, 1] + wc * (b[i, 1] - a[i, 1]))
+            out[k + 2] = sz + r * (a[i, 2] + wc * (b[i, 2] - a[i, 2]))
+
+
+class CloudMapper:
+    """Evaluates the cloud particles of any step from a genealogy (eq. 10-11); holds no per-step state."""
+
+    def __init__(self, genealogy: Genealogy, record: VapourRecord, primitive: PrimitiveFrames):
+        self.genealogy = genealogy
+        self.record = record
+        self.primitive = primitive
+
+    def count(self, t: int) -> int:
+        return int(self.genealogy.cloud_counts[t].sum())
+
+    def max_count(self) -> int:
+        return int(self.genealogy.cloud_counts.sum(axis=1).max(initial=0))
+
+    def cloud_particles(self, t: int, out: np.ndarray | None = None) -> CloudFrame:
+        """Cloud particles at step t. ``out``: an optional float32 buffer of at least 3 x count(t) values,
+        reused across steps so evaluating a whole animation allocates nothing per particle."""
+        g = self.genealogy
+        if not 0 <= t <= g.n_steps:
+            raise ValueError(f"step {t} is outside the simulation's steps 0..{g.n_steps}")
+        copies = np.flatnonzero(g.t0 <= t)
+        s = g.speed[copies] * (t - g.t0[copies])
+        f0, f1, w = self.primitive.frame_of(s)
+        counts = self.primitive.counts[f0]
+        offsets = np.zeros(copies.size + 1, np.int64)
+        np.cumsum(counts, out=offsets[1:])
+        total = int(offsets[-1])
+        if out is None:
+            out = np.empty(3 * total, np.float32)
+        elif out.dtype != np.float32 or out.ndim != 1 or out.size < 3 * total:
+            raise ValueError(f"out must be a flat float32 buffer of at least {3 * total} values")
+        sources = source_positions(t, copies, g, self.record, self.primitive)
+        _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies],
+                    self.primitive.anchor, out)
+        return CloudFrame(t, out[: 3 * total].reshape(total, 3), copies, offsets, g)

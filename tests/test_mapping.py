@@ -1,0 +1,224 @@
+"""Recursive mapping: eq. (10)-(16), windows, Lmax growth, frame independence."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cumuliform.atmosphere import AtmosphereParams, simulate
+from cumuliform.mapping import (CloudMapper, MappingError, MappingParams, PrimitiveFrames, build_genealogy,
+                                source_positions)
+from cumuliform.noise import fbm_noise
+from cumuliform.primitive.primitive_set import PrimitiveSet
+
+STEPS = 480
+
+
+def _primitive(frames=12, particles=60, seed=0):
+    """A small synthetic primitive: particles born in batches, rising and spreading, cloudy above 1 km."""
+    rng = np.random.default_rng(seed)
+    birth = np.sort(rng.integers(0, frames // 2, particles)).astype(np.int32)
+    birth[0] = 0
+    start = rng.normal(0, 100, (particles, 3)) + [0, 0, 900]
+    velocity = rng.normal(0, 10, (particles, 3)) + [0, 0, 40]
+    positions = np.full((frames, particles, 3), np.nan, np.float32)
+    water = np.full((frames, particles), np.nan, np.float32)
+    for s in range(frames):
+        alive = birth <= s
+        p = start + velocity * (s - birth)[:, None]
+        positions[s, alive] = p[alive]
+        water[s, alive] = np.where(p[alive, 2] > 1000, 1e-3, 0.0)
+    return PrimitiveSet(positions, water, np.full_like(water, 280.0), birth, 10.0, {"seed": seed})
+
+
+@pytest.fixture(scope="module")
+def world():
+    density = fbm_noise((24, 32), 3.0, seed=4)
+    atmosphere = AtmosphereParams(Wp_max=1.5)
+    record = simulate(atmosphere, density, STEPS, seed=5)
+    frames = PrimitiveFrames.from_primitive(_primitive())
+    params = MappingParams(max_level=3, selection_ratio=(0.2, 0.5), first_window_steps=40, level_delay_steps=20,
+                           window_steps=(30, 25), seed=3)
+    genealogy = build_genealogy(params, record, frames, density, atmosphere.cell_size_m)
+    return density, atmosphere, record, frames, params, genealogy
+
+
+def test_scene_has_copies_of_every_level(world):
+    *_, genealogy = world
+    assert set(np.unique(genealogy.level)) == {1, 2, 3}
+
+
+def test_eq13_level1_count_follows_condensation_inside_its_window(world):
+    _, _, record, _, params, g = world
+    ts1 = record.first_condensation_step
+    assert ts1 > 0
+    for t in range(STEPS + 1):
+        if t < ts1:
+            assert g.copy_counts[t, 0] == 0
+        elif t <= ts1 + params.first_window_steps:
+            assert g.copy_counts[t, 0] == math.floor(params.ratio(1) * record.n_condensed[t])
+        else:
+            assert g.copy_counts[t, 0] == g.copy_counts[ts1 + params.first_window_steps, 0]
+
+
+def test_eq13_deeper_levels_count_parent_particles_in_whole_primitives(world):
+    _, _, record, frames, params, g = world
+    ts1 = record.first_condensation_step
+    for level in (2, 3):
+        start = ts1 + (level - 1) * params.level_delay_steps
+        end = start + params.window(level)
+        target = [math.floor(params.ratio(level) * g.cloud_counts[t, level - 2] / frames.n_particles)
+                  for t in range(start, end + 1)]
+        # selection never undoes itself: the count is the running maximum of the target
+        np.testing.assert_array_equal(g.copy_counts[start:end + 1, level - 1], np.maximum.accumulate(target))
+        assert g.copy_counts[start - 1, level - 1] == 0
+        assert g.copy_counts[-1, level - 1] == g.copy_counts[end, level - 1]
+
+
+def test_selection_windows_and_level_delay(world):
+    _, _, record, _, params, g = world
+    ts1 = record.first_condensation_step
+    for level in (1, 2, 3):
+        start = ts1 + (level - 1) * params.level_delay_steps
+        t0 = g.t0[g.level == level]
+        assert t0.min() >= start and t0.max() <= start + params.window(level)
+
+
+def test_lmax_grows_only_after_particles_of_the_last_level_appear(world):
+    *_, params, g = world
+    lmax = g.max_level_reached
+    assert lmax[0] == 1 and lmax.max() == params.max_level
+    assert np.all(np.diff(lmax) >= 0) and np.all(np.diff(lmax) <= 1)
+    for t in np.flatnonzero(np.diff(lmax)) + 1:
+        assert g.cloud_counts[t, lmax[t - 1] - 1] > 0
+
+
+def test_eq14_cloud_counts_equal_the_evaluated_frames(world):
+    _, _, record, frames, params, g = world
+    mapper = CloudMapper(g, record, frames)
+    for t in (record.first_condensation_step, 400, STEPS):
+        frame = mapper.cloud_particles(t)
+        np.testing.assert_array_equal(frame.count_per_level(params.max_level), g.cloud_counts[t])
+        # eq. (14) by hand: sum over copies of Nf(A (t - t0))
+        live = g.t0 <= t
+        expected = frames.counts[np.clip(np.floor(g.speed[live] * (t - g.t0[live])), 0, frames.n_frames - 1)
+                                 .astype(int)].sum()
+        assert len(frame.positions) == expected
+
+
+def test_eq15_sources_are_existing_particles(world):
+    _, _, record, frames, _, g = world
+    first = g.level == 1
+    assert np.all(g.parent[first] < record.n_condensed[g.t0[first]])
+    deeper = np.flatnonzero(~first)
+    parents = g.parent[deeper]
+    assert np.all(g.t0[parents] <= g.t0[deeper]) and np.all(g.level[parents] == g.level[deeper] - 1)
+    s_parent = g.speed[parents] * (g.t0[deeper] - g.t0[parents])
+    assert np.all(g.parent_particle[deeper] < frames.count_at(s_parent))
+
+
+def test_eq16_size_and_speed_follow_the_map_under_the_source(world):
+    density, atmosphere, record, frames, params, g = world
+    for c in range(g.n_copies):
+        src = source_positions(int(g.t0[c]), np.array([c]), g, record, frames)[0]
+        ix, iy = (int(np.clip(np.floor(v / atmosphere.cell_size_m), 0, n - 1))
+                  for v, n in ((src[0], density.shape[1]), (src[1], density.shape[0])))
+        assert tuple(g.cell[c]) == (ix, iy)
+        f = density[iy, ix]
+        assert g.size[c] == pytest.approx(params.size_scale * f, rel=1e-6)
+        assert g.speed[c] == pytest.approx(1 + params.speed_scale * f, rel=1e-6)
+
+
+def test_eq10_eq11_positions_by_hand(world):
+    _, _, record, frames, _, g = world
+    mapper = CloudMapper(g, record, frames)
+    checked_fractional = 0
+    for c in (0, g.n_copies // 2, g.n_copies - 1):
+        t = int(g.t0[c]) + 3  # mid-animation: s = 3 A is fractional
+        frame = mapper.cloud_particles(t)
+        k = int(np.flatnonzero(frame.copies == c)[0])
+        s = min(float(g.speed[c]) * (t - g.t0[c]), frames.n_frames - 1)
+        f0 = int(math.floor(s)); f1 = min(f0 + 1, frames.n_frames - 1); w = s - f0
+        checked_fractional += w > 0.05
+        n = frames.counts[f0]
+        pf = frames.positions[f0, :n] * (1 - w) + frames.positions[f1, :n] * w - frames.anchor
+        ps = source_positions(t, np.array([c]), g, record, frames)[0]
+        expected = ps + g.size[c] * pf
+        np.testing.assert_allclose(frame.positions[frame.offsets[k]:frame.offsets[k + 1]], expected, atol=2e-3)
+    assert checked_fractional >= 2
+
+
+def test_anchor_puts_a_copy_base_on_its_source():
+    primitive = _primitive()
+    frames = PrimitiveFrames.from_primitive(primitive)
+    from cumuliform.primitive.preview import growth_curves
+    base = growth_curves(primitive)["cloud_base_m"][primitive.n_frames // 2:]
+    np.testing.assert_allclose(frames.anchor, [0.0, 0.0, np.nanmedian(base)], rtol=1e-6)
+    assert 1000.0 < frames.anchor[2] < 1100.0  # the synthetic cloud condenses above 1 km
+
+
+def test_level2_source_moves_with_its_parent_particle(world):
+    _, _, record, frames, _, g = world
+    mapper = CloudMapper(g, record, frames)
+    child = int(np.flatnonzero(g.level == 2)[0])
+    parent = int(g.parent[child])
+    for t in (int(g.t0[child]), int(g.t0[child]) + 7, STEPS):
+        frame = mapper.cloud_particles(t)
+        k = int(np.flatnonzero(frame.copies == parent)[0])
+        particle = frame.positions[frame.offsets[k] + g.parent_particle[child]]
+        np.testing.assert_allclose(source_positions(t, np.array([child]), g, record, frames)[0], particle,
+                                   atol=2e-3)
+
+
+def test_copies_hold_the_last_primitive_frame():
+    frames = PrimitiveFrames.from_primitive(_primitive(frames=4))
+    f0, f1, w = frames.frame_of(np.array([2.5, 3.0, 9.7]))
+    np.testing.assert_array_equal(f0, [2, 3, 3])
+    np.testing.assert_array_equal(f1, [3, 3, 3])
+    np.testing.assert_allclose(w, [0.5, 0.0, 0.0])
+
+
+def test_steps_in_any_order_equal_a_sequential_run(world):
+    _, _, record, frames, _, g = world
+    mapper = CloudMapper(g, record, frames)
+    steps = list(range(record.first_condensation_step - 2, STEPS + 1, 7))
+    sequential = {t: mapper.cloud_particles(t).positions.copy() for t in steps}
+    shuffled = np.random.default_rng(0).permutation(steps)
+    buffer = np.empty(3 * mapper.max_count(), np.float32)
+    for t in shuffled:
+        np.testing.assert_array_equal(mapper.cloud_particles(int(t), out=buffer).positions, sequential[t])
+    # and a fresh mapper asked for one step alone
+    alone = CloudMapper(g, record, frames).cloud_particles(steps[-3])
+    np.testing.assert_array_equal(alone.positions, sequential[steps[-3]])
+
+
+def test_same_seed_same_genealogy_other_seed_differs(world):
+    density, atmosphere, record, frames, params, g = world
+    again = build_genealogy(params, record, frames, density, atmosphere.cell_size_m)
+    for name in ("level", "parent", "parent_particle", "t0", "speed", "size", "cell"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(g, name))
+    other = build_genealogy(MappingParams(**{**params.__dict__, "seed": 9}), record, frames, density,
+                            atmosphere.cell_size_m)
+    assert not np.array_equal(other.parent, g.parent)
+
+
+def test_literal_rule_multiplies_counts_and_is_refused_past_the_cap(world, monkeypatch):
+    density, atmosphere, record, frames, params, g = world
+    literal = MappingParams(**{**params.__dict__, "count_rule": "literal", "max_level": 2})
+    lit = build_genealogy(literal, record, frames, density, atmosphere.cell_size_m)
+    assert lit.copy_counts[-1, 1] > 10 * g.copy_counts[-1, 1]
+    import cumuliform.mapping as mapping
+    monkeypatch.setattr(mapping, "MAX_CLOUD_PARTICLES", int(lit.cloud_counts.sum(axis=1).max()) - 1)
+    with pytest.raises(MappingError, match="count_rule = 'literal'"):
+        build_genealogy(literal, record, frames, density, atmosphere.cell_size_m)
+
+
+def test_cloud_frame_ids_and_levels(world):
+    _, _, record, frames, _, g = world
+    frame = CloudMapper(g, record, frames).cloud_particles(STEPS)
+    assert frame.positions.dtype == np.float32
+    ids = frame.copy_id
+    assert ids.shape == (len(frame.positions),)
+    np.testing.assert_array_equal(frame.level, g.level[ids])
+    with pytest.raises(ValueError, match="outside"):
+        CloudMapper(g, record, frames).cloud_particles(STEPS + 1)
