@@ -22,13 +22,13 @@ at step t, in any order, in any process. Particles that have not condensed repla
 from __future__ import annotations
 
 import math
-import numbers
-import operator
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+
+from cumuliform.validation import as_int, as_seed, check, is_finite_real
 
 MAX_PARTICLES = 2**24
 """Largest number of vapour particles a generation may create (about 1 GB of forward-pass state), so a typo in
@@ -118,7 +118,7 @@ class AtmosphereParams:
 
     def __post_init__(self) -> None:
         for name in _REAL_FIELDS:
-            _check_real(name, getattr(self, name))
+            _check(is_finite_real(getattr(self, name)), name, getattr(self, name), "a finite real number")
         _check(self.cell_size_m > 0, "cell_size_m", self.cell_size_m, "> 0 metres")
         _check(self.Wp_min >= 0, "Wp_min", self.Wp_min, ">= 0 particles per cell")
         _check(self.Wp_max >= self.Wp_min, "Wp_max", self.Wp_max, f">= Wp_min = {self.Wp_min!r}")
@@ -161,40 +161,7 @@ _REAL_FIELDS = (
 
 
 def _check(ok: bool, name: str, value: object, expected: str) -> None:
-    if not ok:
-        raise ValueError(f"atmosphere parameter {name} = {value!r} is invalid: expected {expected}")
-
-
-def _check_real(name: str, value: object) -> None:
-    ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
-    _check(ok and math.isfinite(float(value)), name, value, "a finite real number")  # type: ignore[arg-type]
-
-
-def _check_seed(seed: int | np.random.SeedSequence) -> int | np.random.SeedSequence:
-    if isinstance(seed, np.random.SeedSequence):
-        return seed
-    if isinstance(seed, (bool, np.bool_)):
-        raise ValueError(f"seed must be a non-negative int or a numpy SeedSequence, got {seed!r}")
-    try:
-        value = operator.index(seed)
-    except TypeError:
-        raise ValueError(f"seed must be a non-negative int or a numpy SeedSequence, got {seed!r}") from None
-    if value < 0:
-        raise ValueError(f"seed must be a non-negative int or a numpy SeedSequence, got {seed!r}")
-    return value
-
-
-def _check_steps(name: str, value: int, low: int, high: int | None = None) -> int:
-    if isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"{name} must be an int, got {value!r}")
-    try:
-        value = operator.index(value)
-    except TypeError:
-        raise ValueError(f"{name} must be an int, got {value!r}") from None
-    if value < low or (high is not None and value > high):
-        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{name} must be an int {allowed}, got {value!r}")
-    return value
+    check(ok, "atmosphere", name, value, expected)
 
 
 def _check_density(density: np.ndarray) -> FloatArray:
@@ -389,13 +356,13 @@ class VapourRecord:
 
     def condensation_ids(self, step: int) -> NDArray[np.int64]:
         """Particle numbers of the Nv(t) condensation particles existing at a step, in condensation order."""
-        step = _check_steps("step", step, 0, self.n_steps)
+        step = as_int("step", step, 0, self.n_steps)
         return self.condensation_order[: self.n_condensed[step]]
 
     def condensation_positions(self, step: int) -> FloatArray:
         """Positions (Nv(t), 3) at a step of the condensation particles existing then, in condensation order:
         the candidates for level-1 sources. At most checkpoint_every - 1 replayed steps."""
-        step = _check_steps("step", step, 0, self.n_steps)
+        step = as_int("step", step, 0, self.n_steps)
         count = int(self.n_condensed[step])
         return self._from_checkpoint(step, np.arange(count)).positions
 
@@ -405,7 +372,7 @@ class VapourRecord:
 
     def state(self, step: int, particles: NDArray[np.integer] | None = None) -> VapourState:
         """Positions, Uz and Tv at a step; condensation particles replay from a checkpoint, the rest from t0."""
-        step = _check_steps("step", step, 0, self.n_steps)
+        step = as_int("step", step, 0, self.n_steps)
         if particles is None:
             ids = np.arange(self.n_particles)
         else:
@@ -455,9 +422,9 @@ def simulate(
     Each step first marks the particles with Tv < Tdp as condensation particles (recording the step and height),
     then, in the next iteration, moves every particle, condensed or not, by eq. (6)-(9).
     """
-    n_steps = _check_steps("n_steps", n_steps, 0)
-    every = _check_steps("checkpoint_every", checkpoint_every, 1)
-    rng = np.random.default_rng(_check_seed(seed))
+    n_steps = as_int("n_steps", n_steps, 0)
+    every = as_int("checkpoint_every", checkpoint_every, 1)
+    rng = np.random.default_rng(as_seed(seed, allow_sequence=True))
     vapour = generate(params, density, rng)
     count = vapour.z.size
 

@@ -25,6 +25,7 @@ from numba import njit, prange
 from cumuliform.atmosphere import VapourRecord
 from cumuliform.primitive.preview import growth_curves
 from cumuliform.primitive.primitive_set import PrimitiveSet
+from cumuliform.validation import check
 
 COUNT_RULES = ("primitives", "literal")
 
@@ -86,8 +87,7 @@ class MappingParams:
 
 
 def _check(ok: bool, name: str, value: object, expected: str) -> None:
-    if not ok:
-        raise ValueError(f"mapping parameter {name} = {value!r} is invalid: expected {expected}")
+    check(ok, "mapping", name, value, expected)
 
 
 class MappingError(ValueError):

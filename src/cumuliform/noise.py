@@ -13,9 +13,6 @@ Conventions, shared by every function here:
 
 from __future__ import annotations
 
-import math
-import numbers
-import operator
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from cumuliform.atomic import save_figure
+from cumuliform.validation import as_int, as_real, as_seed
 
 MIN_SIDE = 8
 """Smallest map side accepted by ``shape`` arguments: smaller maps have almost no frequency content."""
@@ -36,45 +34,18 @@ BETA_RANGE = (0.0, 5.0)
 
 def _check_shape(shape: Sequence[int]) -> tuple[int, int]:
     """Validate a ``(ny, nx)`` shape and return it as plain ints."""
+    not_a_pair = ValueError(f"shape must be a (ny, nx) pair of ints, got {shape!r}")
     if isinstance(shape, (str, bytes)) or not isinstance(shape, Sequence) or len(shape) != 2:
-        raise ValueError(f"shape must be a (ny, nx) pair of ints, got {shape!r}")
-    sides: list[int] = []
-    for side in shape:
-        if isinstance(side, (bool, np.bool_)):
-            raise ValueError(f"shape must be a (ny, nx) pair of ints, got {shape!r}")
-        try:
-            sides.append(operator.index(side))
-        except TypeError:
-            raise ValueError(f"shape must be a (ny, nx) pair of ints, got {shape!r}") from None
-    ny, nx = sides
+        raise not_a_pair
+    try:
+        ny, nx = (as_int("shape", side) for side in shape)
+    except ValueError:
+        raise not_a_pair from None
     if ny < MIN_SIDE or nx < MIN_SIDE:
         raise ValueError(f"shape sides must be at least {MIN_SIDE}, got (ny, nx) = ({ny}, {nx})")
     if ny * nx > MAX_CELLS:
         raise ValueError(f"shape (ny, nx) = ({ny}, {nx}) has more than {MAX_CELLS} cells")
     return ny, nx
-
-
-def _check_real(name: str, value: float, low: float, high: float) -> float:
-    """Validate a finite real number in [low, high] and return it as a float."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise ValueError(f"{name} must be a real number, got {value!r}")
-    value = float(value)
-    if not (math.isfinite(value) and low <= value <= high):
-        raise ValueError(f"{name} must be a finite number in [{low}, {high}], got {value!r}")
-    return value
-
-
-def _check_seed(seed: int) -> int:
-    """Validate a seed for ``numpy.random.default_rng`` (a non-negative int)."""
-    if isinstance(seed, (bool, np.bool_)):
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    try:
-        seed = operator.index(seed)
-    except TypeError:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}") from None
-    if seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    return seed
 
 
 def _rescale_unit(field: np.ndarray) -> np.ndarray:
@@ -94,8 +65,8 @@ def fbm_noise(shape: tuple[int, int], beta: float, seed: int) -> np.ndarray:
     periodic (it tiles seamlessly). Deterministic for a seed via ``numpy.random.default_rng(seed)``.
     """
     ny, nx = _check_shape(shape)
-    beta = _check_real("beta", beta, *BETA_RANGE)
-    seed = _check_seed(seed)
+    beta = as_real("beta", beta, *BETA_RANGE)
+    seed = as_seed(seed)
 
     rng = np.random.default_rng(seed)
     spectrum = np.fft.rfft2(rng.standard_normal((ny, nx)))
@@ -127,10 +98,10 @@ def centre_high_map(
     and ``seed`` are unused (but still validated).
     """
     ny, nx = _check_shape(shape)
-    sigma = _check_real("sigma", sigma, 1e-3, 1e3)
-    noise_amplitude = _check_real("noise_amplitude", noise_amplitude, 0.0, 1.0)
-    beta = _check_real("beta", beta, *BETA_RANGE)
-    seed = _check_seed(seed)
+    sigma = as_real("sigma", sigma, 1e-3, 1e3)
+    noise_amplitude = as_real("noise_amplitude", noise_amplitude, 0.0, 1.0)
+    beta = as_real("beta", beta, *BETA_RANGE)
+    seed = as_seed(seed)
 
     v = (np.arange(ny) + 0.5) / ny - 0.5
     u = (np.arange(nx) + 0.5) / nx - 0.5

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from cumuliform.validation import check
+
 
 @dataclass(frozen=True)
 class Sounding:
@@ -104,5 +106,4 @@ class PrimitiveParams:
 
 
 def _check(ok: bool, name: str, value: object, expected: str) -> None:
-    if not ok:
-        raise ValueError(f"primitive parameter {name} = {value!r} is invalid: expected {expected}")
+    check(ok, "primitive", name, value, expected)
