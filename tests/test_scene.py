@@ -87,8 +87,9 @@ def test_preset_has_the_papers_values(name):
     # Every figure uses the primitive set of Figure 2 (16,401 particles, 154 steps).
     assert scene.primitive == PrimitiveParams()
     assert (scene.primitive.particles, scene.primitive.frames) == (16_401, 154)
-    # Wp_min, Wp_max (and the rest of the atmosphere) stay at the defaults until calibrated against Table 1.
-    assert scene.atmosphere == AtmosphereParams()
+    # Only the vapour particles per cell differ from the atmosphere's defaults: calibrated against Table 1.
+    assert scene.atmosphere.Wp_min == 0.0 and 0.0 < scene.atmosphere.Wp_max < 1.0
+    assert dataclasses.replace(scene.atmosphere, Wp_min=0.0, Wp_max=4.0) == AtmosphereParams()
 
 
 def test_preset_choices_where_the_paper_is_silent():

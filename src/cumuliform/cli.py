@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from cumuliform import __version__
@@ -16,6 +17,7 @@ from cumuliform.atomic import atomic_output
 from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.preview import growth_curves, save_growth_plot, save_strip
+from cumuliform.scene import SceneError, list_presets, load_scene, preset_text
 
 
 class CommandError(Exception):
@@ -66,6 +68,69 @@ def _primitive_command(args: argparse.Namespace) -> None:
         print(f"pictures: {strip}, {growth}")
 
 
+def _presets_command(args: argparse.Namespace) -> None:
+    if args.name:
+        try:
+            print(preset_text(args.name), end="")
+        except SceneError as error:
+            raise CommandError(str(error)) from None
+        return
+    print(f"{'preset':8} {'figure':>6} {'steps':>6} {'Table 1 particles':>18}  description")
+    for scene in list_presets():
+        count = f"{scene.paper.cloud_particles:,}" if scene.paper.cloud_particles else "-"
+        figure = scene.figure if scene.figure is not None else "-"
+        print(f"{scene.name:8} {figure:>6} {scene.steps:>6} {count:>18}  {scene.description}")
+    print("\ncumuliform presets NAME prints a preset's scene file, a starting point for your own.")
+
+
+def _simulate_command(args: argparse.Namespace) -> None:
+    import resource
+
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.noise import save_map_png
+    from cumuliform.report import run_stats, save_counts_plot
+
+    try:
+        scene = load_scene(args.scene)
+    except SceneError as error:
+        raise CommandError(str(error)) from None
+    out = Path(args.out)
+    bars: dict[str, tqdm] = {}
+
+    def progress(phase: str, done: int, total: int) -> None:
+        if args.quiet:
+            return
+        bar = bars.get(phase) or bars.setdefault(phase, tqdm(total=total, desc=phase, unit="step" if phase != "primitive" else "frame"))
+        bar.update(done - bar.n)
+
+    sim = HybridSimulation.build(scene, progress=progress)
+    for bar in bars.values():
+        bar.close()
+    started = time.perf_counter()
+    buffer = np.empty(3 * sim.mapper.max_count(), np.float32)
+    for t in tqdm(range(sim.steps + 1), desc="cloud particles", unit="step", disable=args.quiet):
+        frame = sim.cloud_particles(t, out=buffer)
+        if len(frame.positions) != sim.mapper.count(t):
+            raise RuntimeError(f"step {t}: evaluated {len(frame.positions)} particles, genealogy says {sim.mapper.count(t)}")
+    sim.timings_s["cloud_particles_all_steps"] = time.perf_counter() - started
+    stats = run_stats(sim)
+    stats["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    save_map_png(sim.density, _ensure_dir(out) / "density_map.png", title=f"{scene.name}: density map")
+    save_counts_plot(sim, out / "counts.png")
+    with atomic_output(out / "stats.json") as f:
+        f.write(json.dumps(stats, indent=2).encode())
+    if not args.quiet:
+        paper = f" (paper, Table 1: {stats['paper_cloud_particles']:,})" if "paper_cloud_particles" in stats else ""
+        print(f"{scene.name}: {stats['cloud_particles']:,} cloud particles at step {scene.steps}{paper}; "
+              f"copies per level {stats['copies_per_level']}")
+        print(f"wrote {out / 'stats.json'}, {out / 'density_map.png'}, {out / 'counts.png'}")
+
+
+def _ensure_dir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
 def _int_at_least(minimum: int):
     def parse(text: str) -> int:
         try:
@@ -93,6 +158,21 @@ def build_parser() -> argparse.ArgumentParser:
     primitive.add_argument("--rebuild", action="store_true", help="simulate again even if a cached set exists")
     primitive.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     primitive.set_defaults(handler=_primitive_command)
+
+    presets = commands.add_parser("presets", help="list the built-in scenes (the paper's figures)",
+                                  description="List the built-in scenes, or print one preset's scene file.")
+    presets.add_argument("name", nargs="?", help="print this preset's scene file (TOML) instead")
+    presets.set_defaults(handler=_presets_command)
+
+    simulate = commands.add_parser(
+        "simulate", help="run the hybrid simulation of a scene without rendering",
+        description="Run the hybrid simulation (density map, rising vapour, recursive mapping) of a preset or a "
+                    "scene file, evaluate the cloud particles of every step, and write stats.json, "
+                    "density_map.png and counts.png to --out.")
+    simulate.add_argument("scene", metavar="PRESET_OR_FILE", help="a preset name (see 'cumuliform presets') or a .toml file")
+    simulate.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
+    simulate.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    simulate.set_defaults(handler=_simulate_command)
     return parser
 
 

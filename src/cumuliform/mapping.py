@@ -252,14 +252,16 @@ class _Copies:
 
 
 def build_genealogy(params: MappingParams, record: VapourRecord, primitive: PrimitiveFrames, density: np.ndarray,
-                    cell_size_m: float, progress: Callable[[int, int], None] | None = None) -> Genealogy:
+                    cell_size_m: float, progress: Callable[[int, int], None] | None = None,
+                    seed: np.random.SeedSequence | int | None = None) -> Genealogy:
     """The forward pass of the paper's pseudocode (lines 9-37), recording every copy it maps.
 
     At each step t, for each level L <= Lmax whose window [ts[L], te[L]] holds t, new sources are selected until
     G[L](t) of eq. (13) have been (floor of it): level 1 among the Nv(t) condensation particles, level L among the
     Nc[L-1](t) cloud particles of level L - 1 (uniformly, eq. 15). Lmax grows when level-Lmax particles appear.
+    ``seed`` overrides ``params.seed`` (a scene derives it from its master seed).
     """
-    rng = np.random.default_rng(params.seed)
+    rng = np.random.default_rng(params.seed if seed is None else seed)
     n_steps, levels = record.n_steps, params.max_level
     ny, nx = density.shape
     ts1 = record.first_condensation_step

@@ -1,0 +1,96 @@
+"""The hybrid simulation of a scene: density map, primitive, rising vapour, genealogy; then any step on its own.
+
+``HybridSimulation.build`` runs everything random once (cheap); ``cloud_particles(t)`` then evaluates one step
+from the recorded genealogy, so steps can be computed in any order or in parallel.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cumuliform.atmosphere import VapourRecord, simulate
+from cumuliform.mapping import CloudFrame, CloudMapper, Genealogy, PrimitiveFrames, build_genealogy
+from cumuliform.primitive.cache import cached_primitive
+from cumuliform.primitive.primitive_set import PrimitiveSet
+from cumuliform.scene import Scene
+
+Phase = Callable[[str, int, int], None]
+"""progress(phase, done, total) for the phases "primitive", "atmosphere" and "genealogy"."""
+
+ATMOSPHERE_STREAM, MAPPING_STREAM = 1, 2
+"""Independent random streams spawned from the scene's master seed."""
+
+
+@dataclass
+class HybridSimulation:
+    scene: Scene
+    density: np.ndarray
+    primitive: PrimitiveSet
+    record: VapourRecord
+    genealogy: Genealogy
+    mapper: CloudMapper
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, scene: Scene, primitive: PrimitiveSet | None = None,
+              progress: Phase | None = None) -> "HybridSimulation":
+        """Run the cheap forward pass of ``scene``. ``primitive``: a primitive set to use instead of the scene's
+        cached one (its frame dt must equal the atmosphere's dt: the two clocks share it)."""
+        timings: dict[str, float] = {}
+        started = time.perf_counter()
+        density = scene.density_map()
+        timings["density_map"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        if primitive is None:
+            primitive = cached_primitive(scene.primitive, _phase(progress, "primitive"))[0]
+        if abs(primitive.frame_dt_s - scene.atmosphere.dt_s) > 1e-9:
+            raise ValueError(f"the primitive's frame dt ({primitive.frame_dt_s} s) differs from the atmosphere's "
+                             f"dt_s ({scene.atmosphere.dt_s} s): the paper's two clocks share one dt")
+        frames = PrimitiveFrames.from_primitive(primitive)
+        timings["primitive"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        seeds = np.random.SeedSequence(scene.seed)
+        record = simulate(scene.atmosphere, density, scene.steps,
+                          np.random.SeedSequence(seeds.entropy, spawn_key=(ATMOSPHERE_STREAM,)))
+        timings["atmosphere"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        genealogy = build_genealogy(scene.mapping, record, frames, density, scene.atmosphere.cell_size_m,
+                                    _phase(progress, "genealogy"),
+                                    seed=np.random.SeedSequence(seeds.entropy,
+                                                                spawn_key=(MAPPING_STREAM, scene.mapping.seed)))
+        timings["genealogy"] = time.perf_counter() - started
+        return cls(scene, density, primitive, record, genealogy, CloudMapper(genealogy, record, frames), timings)
+
+    @property
+    def steps(self) -> int:
+        return self.scene.steps
+
+    def cloud_particles(self, t: int, out: np.ndarray | None = None) -> CloudFrame:
+        """Cloud particles at step t: float32 positions, plus copy id and recursion level per particle."""
+        return self.mapper.cloud_particles(t, out)
+
+    def vapour_particles(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (n, 3) of all water-vapour particles at step t, and which of them have condensed."""
+        positions = self.record.positions(t)
+        condensed = (self.record.condensed_step >= 0) & (self.record.condensed_step <= t)
+        return positions, condensed
+
+    def step_counts(self) -> dict[str, np.ndarray]:
+        """Per step 0..steps: condensation and vapour particles, cloud particles and copies per level, Lmax."""
+        g = self.genealogy
+        return {"condensation_particles": self.record.n_condensed, "vapour_particles": self.record.n_vapour,
+                "cloud_particles_per_level": g.cloud_counts, "copies_per_level": g.copy_counts,
+                "max_level": g.max_level_reached}
+
+
+def _phase(progress: Phase | None, name: str) -> Callable[..., None] | None:
+    if progress is None:
+        return None
+    return lambda done, total, *rest: progress(name, done, total)

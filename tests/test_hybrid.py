@@ -1,0 +1,52 @@
+"""The hybrid simulation of the presets: Table 1 counts, flat cloud base, the Python API."""
+
+import numpy as np
+import pytest
+
+from cumuliform.hybrid import HybridSimulation
+from cumuliform.scene import load_scene
+
+TABLE_1 = {"fig1": 1_592_646, "fig5": 4_534_381, "fig6": 492_646, "fig7a": 1_405_644, "fig7b": 1_707_802,
+           "fig8": 1_973_087}
+"""The paper's Table 1: cloud particles at the last step."""
+
+
+@pytest.fixture(scope="module")
+def simulations(default_primitive_set):
+    return {name: HybridSimulation.build(load_scene(name), primitive=default_primitive_set)
+            for name in (*TABLE_1, "fig9")}
+
+
+@pytest.mark.parametrize("name", list(TABLE_1))
+def test_presets_reproduce_table_1_within_25_percent(simulations, name):
+    sim = simulations[name]
+    final = int(sim.genealogy.cloud_counts[-1].sum())
+    assert final == pytest.approx(TABLE_1[name], rel=0.25)
+    # and the mapping evaluates to exactly that many particles
+    assert len(sim.cloud_particles(sim.steps).positions) == final
+
+
+def test_fig9_is_sparse(simulations):
+    fig9 = simulations["fig9"]
+    area_km2 = np.prod(fig9.density.shape) * (fig9.scene.atmosphere.cell_size_m / 1000.0) ** 2
+    per_km2 = {name: simulations[name].genealogy.cloud_counts[-1].sum()
+               / (np.prod(simulations[name].density.shape) * (simulations[name].scene.atmosphere.cell_size_m / 1e3) ** 2)
+               for name in TABLE_1}
+    assert fig9.genealogy.cloud_counts[-1].sum() / area_km2 < min(per_km2.values())
+
+
+def test_recursion_reaches_deeper_levels_and_condensation_starts_near_step_350(simulations):
+    for name in ("fig6", "fig7a", "fig7b", "fig8"):
+        sim = simulations[name]
+        assert sim.genealogy.copy_counts[-1, 1] > 0  # level-2 copies exist
+        assert 330 <= sim.record.first_condensation_step <= 370  # paper: "around step 350"
+
+
+def test_vapour_and_condensation_particles_api(simulations):
+    sim = simulations["fig7a"]
+    positions, condensed = sim.vapour_particles(420)
+    assert positions.shape == (sim.record.n_particles, 3)
+    assert condensed.sum() == sim.step_counts()["condensation_particles"][420]
+    frame = sim.cloud_particles(420)
+    assert frame.positions.dtype == np.float32
+    assert set(np.unique(frame.level)) <= set(range(1, sim.scene.mapping.max_level + 1))
