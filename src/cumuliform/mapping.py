@@ -330,26 +330,42 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
     return copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts)
 
 
+_BLOCK = 48
+"""Floats per inner block of the mapping kernel (16 particles): a whole number of xyz triples and of SIMD lanes."""
+
+
 @njit(cache=True, parallel=True, fastmath=True)
 def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, out):
     """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor) for i < counts[c].
 
-    ``out`` is flat (3 n,): flat indexing of the output measured twice as fast as out[k, a] here.
+    Written as out = S + ca P[f0] + cb P[f1] over flat runs of floats, where S is the copy's xyz constant tiled
+    over a block of 16 particles: a fixed-length inner loop without the stride-3 pattern, which the compiler
+    vectorises (a plain xyz loop ran at a third of NumPy's copy speed, this one at about its speed). A copy held
+    at a frame (w = 0: every copy past the primitive's end) reads one frame, not two.
     """
     for c in prange(counts.shape[0]):
-        a = positions[f0[c]]
-        b = positions[f1[c]]
-        wc = w[c]
+        n3 = 3 * counts[c]
+        a = positions[f0[c]].reshape(-1)
+        b = positions[f1[c]].reshape(-1)
         r = sizes[c]
-        sx = sources[c, 0] - r * anchor[0]
-        sy = sources[c, 1] - r * anchor[1]
-        sz = sources[c, 2] - r * anchor[2]
-        base = 3 * offsets[c]
-        for i in range(counts[c]):
-            k = base + 3 * i
-            out[k] = sx + r * (a[i, 0] + wc * (b[i, 0] - a[i, 0]))
-            out[k + 1] = sy + r * (a[i, 1] + wc * (b[i, 1] - a[i, 1]))
-            out[k + 2] = sz + r * (a[i, 2] + wc * (b[i, 2] - a[i, 2]))
+        ca = np.float32(r * (1.0 - w[c]))
+        cb = np.float32(r * w[c])
+        pattern = np.empty(_BLOCK, np.float32)
+        for j in range(0, _BLOCK, 3):
+            for axis in range(3):
+                pattern[j + axis] = sources[c, axis] - r * anchor[axis]
+        o = out[3 * offsets[c]: 3 * offsets[c] + n3]
+        full = n3 - n3 % _BLOCK
+        if cb == 0.0:
+            for base in range(0, full, _BLOCK):
+                for j in range(_BLOCK):
+                    o[base + j] = pattern[j] + ca * a[base + j]
+        else:
+            for base in range(0, full, _BLOCK):
+                for j in range(_BLOCK):
+                    o[base + j] = pattern[j] + ca * a[base + j] + cb * b[base + j]
+        for k in range(full, n3):
+            o[k] = pattern[k - full] + ca * a[k] + cb * b[k]
 
 
 class CloudMapper:
