@@ -13,3 +13,14 @@ def default_primitive_set():
     from cumuliform.primitive.simulate import simulate_primitive
 
     return simulate_primitive()
+
+
+@pytest.fixture
+def cached_default_primitive(default_primitive_set):
+    """Put the session's default primitive into this test's cache, so commands find it instead of rebuilding."""
+    from cumuliform.primitive.cache import cache_path
+    from cumuliform.primitive.fileformat import write_primitive
+    from cumuliform.primitive.params import PrimitiveParams
+
+    write_primitive(cache_path(PrimitiveParams()), default_primitive_set)
+    return default_primitive_set

@@ -43,3 +43,41 @@ def test_unwritable_output_is_a_clear_error(tmp_path, capsys):
                  "--quiet"]) == 1
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(blocker) in err
+
+
+def test_presets_command_lists_every_preset_and_prints_one(capsys):
+    assert main(["presets"]) == 0
+    listing = capsys.readouterr().out
+    for name in ("fig1", "fig5", "fig6", "fig7a", "fig7b", "fig8", "fig9"):
+        assert f"\n{name} " in listing
+    assert "1,973,087" in listing
+    assert main(["presets", "fig6"]) == 0
+    assert "max_level = 5" in capsys.readouterr().out
+    assert main(["presets", "fig66"]) == 2
+
+
+def test_simulate_command_writes_stats_and_pictures(tmp_path, cached_default_primitive):
+    out = tmp_path / "sim"
+    assert main(["simulate", "fig6", "--out", str(out), "--quiet"]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    for key in ("preset", "steps", "cloud_particles", "cloud_particles_per_level", "copies_per_level",
+                "condensation_particles", "timings_s", "peak_rss_bytes"):
+        assert key in stats
+    assert stats["preset"] == "fig6" and stats["steps"] == 491
+    assert stats["cloud_particles"] == sum(stats["cloud_particles_per_level"])
+    assert abs(stats["cloud_particles"] / 492_646 - 1) < 0.25
+    assert {"atmosphere", "genealogy", "cloud_particles_all_steps"} <= set(stats["timings_s"])
+    for picture in ("density_map.png", "counts.png"):
+        image = np.asarray(Image.open(out / picture).convert("L"), np.float64)
+        assert image.std() > 5
+
+
+def test_simulate_rejects_a_bad_scene_in_one_line_before_computing(tmp_path):
+    scene = tmp_path / "bad.toml"
+    scene.write_text("[mapping]\nselection_ratio = [1.5]\n")
+    run = subprocess.run([sys.executable, "-m", "cumuliform.cli", "simulate", str(scene), "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True)
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.toml" in lines[0] and "selection_ratio" in lines[0] and "1.5" in lines[0]
+    assert not (tmp_path / "out").exists()
