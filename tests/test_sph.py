@@ -31,12 +31,18 @@ NEUTRAL = Sounding(heights_m=(0.0, 10_000.0), temperatures_K=(300.0, 300.0 - DRY
 """Dry air in a dry-adiabatic environment: neutral stratification (moist air would diffuse vapour upward)."""
 
 
-def test_block_at_rest_in_neutral_conditions_stays_at_rest_and_incompressible():
-    params = PrimitiveParams(particles=1000, sounding=NEUTRAL)
+def _neutral_block(height, **params):
+    """A 10^3 lattice block of dry air at rest at the environment's temperature in the neutral sounding."""
+    params = PrimitiveParams(particles=1000, sounding=NEUTRAL, **params)
     sim = PrimitiveSimulation(params, emit=False)
-    points = _block(params.spacing_m, 10, (0.0, 0.0, 2000.0))
+    points = _block(params.spacing_m, 10, (0.0, 0.0, height))
     te, qe = sim.environment(points[:, 2])
     sim.place(points, te, qe)
+    return params, sim, points
+
+
+def test_block_at_rest_in_neutral_conditions_stays_at_rest_and_incompressible():
+    params, sim, points = _neutral_block(2000.0)
     sim.vmax = 0.5  # CFL steps of 50 s would be capped at max_dt_s
     sim.advance_to(600.0)
     P = sim.particles
@@ -79,7 +85,7 @@ def test_warm_bubble_rises_and_neutral_bubble_does_not():
 
 def test_pressure_forces_conserve_momentum():
     rng = np.random.default_rng(0)
-    params = PrimitiveParams(particles=1000)
+    params = PrimitiveParams(particles=1000, sounding=NEUTRAL, surface_drag_per_s=0.0)
     sim = PrimitiveSimulation(params, emit=False)
     points = _block(params.spacing_m * 0.85, 10, (0.0, 0.0, 1000.0)) + rng.normal(0, 2.0, (1000, 3))
     te, qe = sim.environment(points[:, 2])
@@ -88,17 +94,14 @@ def test_pressure_forces_conserve_momentum():
     before = np.array([P.vx.sum(), P.vy.sum(), P.vz.sum()], np.float64)
     sim.step(1.0)  # compressed by 15 %: the pressure solve does real work
     after = np.array([P.vx.sum(), P.vy.sum(), P.vz.sum()], np.float64)
-    # only buoyancy and surface drag act besides pressure and viscosity; neutral + zero mean velocity -> tiny
+    # pressure and viscosity are pairwise antisymmetric; no drag, and no buoyancy in neutral dry air
     assert sim.iterations["density"] >= 2
-    assert np.abs(after - before).max() < 1e-2 * np.abs(before).max() + 1.0
+    speed_sum = np.abs(np.stack([P.vx, P.vy, P.vz])).sum()
+    assert np.abs(after - before).max() < 1e-5 * speed_sum
 
 
 def test_lattice_mass_gives_rest_density():
-    params = PrimitiveParams(particles=1000, sounding=NEUTRAL)
-    sim = PrimitiveSimulation(params, emit=False)
-    points = _block(params.spacing_m, 10, (0.0, 0.0, 1000.0))
-    te, qe = sim.environment(points[:, 2])
-    sim.place(points, te, qe)
+    params, sim, points = _neutral_block(1000.0)
     sim.step(0.1)
     P = sim.particles
     centre = np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1))
