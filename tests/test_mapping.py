@@ -222,3 +222,19 @@ def test_cloud_frame_ids_and_levels(world):
     np.testing.assert_array_equal(frame.level, g.level[ids])
     with pytest.raises(ValueError, match="outside"):
         CloudMapper(g, record, frames).cloud_particles(STEPS + 1)
+
+
+def test_cloud_water_follows_the_primitive_particle(world):
+    _, _, record, frames, _, g = world
+    mapper = CloudMapper(g, record, frames)
+    c = g.n_copies - 1
+    t = int(g.t0[c]) + 2
+    frame = mapper.cloud_particles(t)
+    water = mapper.cloud_water(frame)
+    k = int(np.flatnonzero(frame.copies == c)[0])
+    s = float(g.speed[c]) * 2
+    f0 = int(math.floor(s)); f1 = min(f0 + 1, frames.n_frames - 1); w = s - f0
+    n = frames.counts[f0]
+    expected = frames.cloud_water[f0, :n] * (1 - w) + frames.cloud_water[f1, :n] * w
+    np.testing.assert_allclose(water[frame.offsets[k]:frame.offsets[k + 1]], expected, rtol=1e-5, atol=1e-9)
+    assert water.shape == (len(frame.positions),) and np.all(water >= 0)

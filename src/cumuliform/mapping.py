@@ -111,13 +111,15 @@ class PrimitiveFrames:
     positions: np.ndarray  # (F, N, 3) float32, metres, relative to the source on the ground (memory-mapped)
     counts: np.ndarray  # (F,) int64: Nf(s)
     anchor: np.ndarray  # (3,) float32
+    cloud_water: np.ndarray | None = None  # (F, N) float32 kg/kg (memory-mapped), for rendering density
 
     @classmethod
     def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
         base = growth_curves(primitive)["cloud_base_m"]
         later = base[primitive.n_frames // 2:]
         height = float(np.nanmedian(later)) if np.isfinite(later).any() else 0.0
-        return cls(primitive.positions, primitive.counts(), np.array([0.0, 0.0, height], np.float32))
+        return cls(primitive.positions, primitive.counts(), np.array([0.0, 0.0, height], np.float32),
+                   primitive.cloud_water)
 
     @property
     def n_frames(self) -> int:
@@ -368,6 +370,18 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, o
             o[k] = pattern[k - full] + ca * a[k] + cb * b[k]
 
 
+@njit(cache=True, parallel=True, fastmath=True)
+def _copy_water(water, f0, f1, w, counts, offsets, out):
+    """out[offsets[c] + i] = lerp(q_c[f0_c, i], q_c[f1_c, i], w_c): each particle's cloud water (kg/kg)."""
+    for c in prange(counts.shape[0]):
+        a = water[f0[c]]
+        b = water[f1[c]]
+        wc = np.float32(w[c])
+        o = out[offsets[c]: offsets[c] + counts[c]]
+        for i in range(counts[c]):
+            o[i] = a[i] + wc * (b[i] - a[i])
+
+
 class CloudMapper:
     """Evaluates the cloud particles of any step from a genealogy (eq. 10-11); holds no per-step state."""
 
@@ -403,3 +417,19 @@ class CloudMapper:
         _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies],
                     self.primitive.anchor, out)
         return CloudFrame(t, out[: 3 * total].reshape(total, 3), copies, offsets, g)
+
+    def cloud_water(self, frame: CloudFrame, out: np.ndarray | None = None) -> np.ndarray:
+        """Cloud water (kg/kg) of every particle of ``frame``, interpolated in s like its position: the density a
+        renderer splats. ``out``: an optional reusable float32 buffer of at least len(frame.positions) values."""
+        if self.primitive.cloud_water is None:
+            raise ValueError("this primitive carries no cloud water")
+        g = self.genealogy
+        s = g.speed[frame.copies] * (frame.step - g.t0[frame.copies])
+        f0, f1, w = self.primitive.frame_of(s)
+        total = len(frame.positions)
+        if out is None:
+            out = np.empty(total, np.float32)
+        elif out.dtype != np.float32 or out.ndim != 1 or out.size < total:
+            raise ValueError(f"out must be a flat float32 buffer of at least {total} values")
+        _copy_water(self.primitive.cloud_water, f0, f1, w, self.primitive.counts[f0], frame.offsets, out)
+        return out[:total]
