@@ -151,7 +151,7 @@ def test_eq10_eq11_positions_by_hand(world):
 def test_anchor_puts_a_copy_base_on_its_source():
     primitive = _primitive()
     frames = PrimitiveFrames.from_primitive(primitive)
-    from cumuliform.primitive.preview import growth_curves
+    from cumuliform.primitive.primitive_set import growth_curves
     base = growth_curves(primitive)["cloud_base_m"][primitive.n_frames // 2:]
     np.testing.assert_allclose(frames.anchor, [0.0, 0.0, np.nanmedian(base)], rtol=1e-6)
     assert 1000.0 < frames.anchor[2] < 1100.0  # the synthetic cloud condenses above 1 km

@@ -5,7 +5,7 @@ import pytest
 
 from cumuliform.primitive.cache import cache_path, cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
-from cumuliform.primitive.preview import growth_curves
+from cumuliform.primitive.primitive_set import growth_curves
 from cumuliform.primitive.simulate import disk_lattice, disk_lattice_size, emission_schedule, simulate_primitive
 
 SMALL = PrimitiveParams(particles=1500, frames=40)

@@ -16,7 +16,8 @@ from cumuliform import __version__
 from cumuliform.atomic import atomic_output
 from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
-from cumuliform.primitive.preview import growth_curves, save_growth_plot, save_strip
+from cumuliform.primitive.preview import save_growth_plot, save_strip
+from cumuliform.primitive.primitive_set import growth_curves
 from cumuliform.scene import SceneError, list_presets, load_scene, preset_text
 
 

@@ -23,8 +23,7 @@ import numpy as np
 from numba import njit, prange
 
 from cumuliform.atmosphere import VapourRecord
-from cumuliform.primitive.preview import growth_curves
-from cumuliform.primitive.primitive_set import PrimitiveSet
+from cumuliform.primitive.primitive_set import PrimitiveSet, growth_curves
 from cumuliform.validation import check
 
 COUNT_RULES = ("primitives", "literal")

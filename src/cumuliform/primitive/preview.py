@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from cumuliform.atomic import save_figure
-from cumuliform.primitive.primitive_set import PrimitiveSet
+from cumuliform.primitive.primitive_set import PrimitiveSet, growth_curves
 
 SKY = np.array([0.42, 0.62, 0.86])
 PLUME = np.array([0.62, 0.70, 0.80])
@@ -89,27 +89,6 @@ def save_strip(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:
         ax.tick_params(labelsize=7)
     fig.suptitle("3D cloud primitive set (side view; white: cloud water, grey: clear rising air)", fontsize=10)
     return save_figure(fig, path, dpi=110)
-
-
-def growth_curves(primitive: PrimitiveSet) -> dict[str, np.ndarray]:
-    """Per frame: particle count, cloud top and base heights, horizontal extent of the cloudy particles."""
-    counts = primitive.counts()
-    top = np.full(primitive.n_frames, np.nan)
-    base = np.full(primitive.n_frames, np.nan)
-    width = np.full(primitive.n_frames, np.nan)
-    for s in range(primitive.n_frames):
-        pos = primitive.frame_positions(s)
-        cloudy = primitive.frame_cloud_water(s) > CLOUDY
-        if cloudy.any():
-            p = pos[cloudy]
-            top[s] = p[:, 2].max()
-            base[s] = np.percentile(p[:, 2], 1)
-            width[s] = max(np.ptp(p[:, 0]), np.ptp(p[:, 1]))
-    return {"particles": counts, "cloud_top_m": top, "cloud_base_m": base, "cloud_width_m": width}
-
-
-CLOUDY = 1e-5
-"""Cloud water mixing ratio (kg/kg) above which a particle counts as cloud (0.01 g/kg)."""
 
 
 def save_growth_plot(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:

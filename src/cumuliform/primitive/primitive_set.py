@@ -63,3 +63,25 @@ class PrimitiveSet:
 
     def frame_temperature(self, frame: int) -> np.ndarray:
         return self.temperature[frame, : self.count(frame)]
+
+
+CLOUDY = 1e-5
+"""Cloud water mixing ratio (kg/kg) above which a particle counts as cloud (0.01 g/kg)."""
+
+
+def growth_curves(primitive: PrimitiveSet) -> dict[str, np.ndarray]:
+    """Per frame: particle count, cloud top and base heights, horizontal extent of the cloudy particles."""
+    counts = primitive.counts()
+    top = np.full(primitive.n_frames, np.nan)
+    base = np.full(primitive.n_frames, np.nan)
+    width = np.full(primitive.n_frames, np.nan)
+    for s in range(primitive.n_frames):
+        pos = primitive.frame_positions(s)
+        cloudy = primitive.frame_cloud_water(s) > CLOUDY
+        if cloudy.any():
+            p = pos[cloudy]
+            top[s] = p[:, 2].max()
+            base[s] = np.percentile(p[:, 2], 1)
+            width[s] = max(np.ptp(p[:, 0]), np.ptp(p[:, 1]))
+    return {"particles": counts, "cloud_top_m": top, "cloud_base_m": base, "cloud_width_m": width}
+
