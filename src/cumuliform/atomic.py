@@ -65,3 +65,12 @@ def save_figure(fig, path: str | os.PathLike[str], dpi: int = 100) -> Path:
     with atomic_output(path) as f:
         fig.savefig(f, format="png", dpi=dpi, bbox_inches="tight")
     return Path(path)
+
+
+def save_json(data: object, path: str | os.PathLike[str]) -> Path:
+    """Write ``data`` as indented JSON atomically; returns the path."""
+    import json
+
+    with atomic_output(path) as f:
+        f.write(json.dumps(data, indent=2).encode())
+    return Path(path)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import time
@@ -13,7 +12,7 @@ import numpy as np
 from tqdm import tqdm
 
 from cumuliform import __version__
-from cumuliform.atomic import atomic_output
+from cumuliform.atomic import atomic_output, save_json
 from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.preview import save_growth_plot, save_strip
@@ -23,6 +22,29 @@ from cumuliform.scene import SceneError, list_presets, load_scene, preset_text
 
 class CommandError(Exception):
     """A problem with the user's input: reported in one line, exit status 2."""
+
+
+class _PhaseBars:
+    """One progress bar per phase of a long job, created when the phase first reports: progress(phase, done, total)."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.bars: dict[str, tqdm] = {}
+
+    def __enter__(self) -> "_PhaseBars":
+        return self
+
+    def __call__(self, phase: str, done: int, total: int) -> None:
+        if self.quiet:
+            return
+        if phase not in self.bars:
+            self.bars[phase] = tqdm(total=total, desc=phase, unit="frame" if phase == "primitive" else "step")
+        bar = self.bars[phase]
+        bar.update(done - bar.n)
+
+    def __exit__(self, *exc: object) -> None:
+        for bar in self.bars.values():
+            bar.close()
 
 
 def _primitive_command(args: argparse.Namespace) -> None:
@@ -61,8 +83,7 @@ def _primitive_command(args: argparse.Namespace) -> None:
         "final_cloud_base_m": float(curves["cloud_base_m"][-1]),
         "final_cloud_width_m": float(curves["cloud_width_m"][-1]),
     }
-    with atomic_output(out / "primitive_stats.json") as f:
-        f.write(json.dumps(stats, indent=2).encode())
+    save_json(stats, out / "primitive_stats.json")
     if not args.quiet:
         how = "built" if built else "taken from the cache"
         print(f"primitive set ({primitive.n_particles:,} particles, {primitive.n_frames} frames) {how}: {target}")
@@ -96,17 +117,8 @@ def _simulate_command(args: argparse.Namespace) -> None:
     except SceneError as error:
         raise CommandError(str(error)) from None
     out = Path(args.out)
-    bars: dict[str, tqdm] = {}
-
-    def progress(phase: str, done: int, total: int) -> None:
-        if args.quiet:
-            return
-        bar = bars.get(phase) or bars.setdefault(phase, tqdm(total=total, desc=phase, unit="step" if phase != "primitive" else "frame"))
-        bar.update(done - bar.n)
-
-    sim = HybridSimulation.build(scene, progress=progress)
-    for bar in bars.values():
-        bar.close()
+    with _PhaseBars(args.quiet) as progress:
+        sim = HybridSimulation.build(scene, progress=progress)
     started = time.perf_counter()
     buffer = np.empty(3 * sim.mapper.max_count(), np.float32)
     for t in tqdm(range(sim.steps + 1), desc="cloud particles", unit="step", disable=args.quiet):
@@ -118,8 +130,7 @@ def _simulate_command(args: argparse.Namespace) -> None:
     stats["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     save_map_png(sim.density, _ensure_dir(out) / "density_map.png", title=f"{scene.name}: density map")
     save_counts_plot(sim, out / "counts.png")
-    with atomic_output(out / "stats.json") as f:
-        f.write(json.dumps(stats, indent=2).encode())
+    save_json(stats, out / "stats.json")
     if not args.quiet:
         paper = f" (paper, Table 1: {stats['paper_cloud_particles']:,})" if "paper_cloud_particles" in stats else ""
         print(f"{scene.name}: {stats['cloud_particles']:,} cloud particles at step {scene.steps}{paper}; "
