@@ -38,6 +38,8 @@ class _PhaseBars:
         if self.quiet:
             return
         if phase not in self.bars:
+            for finished in self.bars.values():  # phases run one after another: one live bar at a time
+                finished.close()
             self.bars[phase] = tqdm(total=total, desc=phase, unit="frame" if phase == "primitive" else "step")
         bar = self.bars[phase]
         bar.update(done - bar.n)
@@ -138,6 +140,55 @@ def _simulate_command(args: argparse.Namespace) -> None:
         print(f"wrote {out / 'stats.json'}, {out / 'density_map.png'}, {out / 'counts.png'}")
 
 
+def _render_overrides(args: argparse.Namespace, params):
+    """The scene's [render] table with this run's command-line options applied (validated by RenderParams)."""
+    import dataclasses
+
+    changes: dict[str, object] = {}
+    if args.resolution:
+        width, _, height = args.resolution.lower().partition("x")
+        if not (width.isdigit() and height.isdigit()):
+            raise CommandError(f"--resolution {args.resolution!r}: expected WIDTHxHEIGHT, e.g. 1280x720")
+        changes.update(width=int(width), height=int(height))
+    if args.every is not None:
+        changes["every_steps"] = args.every
+    if args.frames:
+        start, sep, end = args.frames.partition(":")
+        try:
+            first = int(start) if start else -1
+            last = int(end) if (sep and end) else (first if not sep else -1)
+        except ValueError:
+            raise CommandError(f"--frames {args.frames!r}: expected STEP, START:END, START: or :END") from None
+        changes.update(start_step=first, end_step=last)
+    if args.view:
+        changes["view"] = args.view
+    if args.shading:
+        changes["shading"] = args.shading
+    try:
+        return dataclasses.replace(params, **changes)
+    except ValueError as error:
+        raise CommandError(str(error)) from None
+
+
+def _run_command(args: argparse.Namespace) -> None:
+    from cumuliform.run import run_scene
+
+    try:
+        scene = load_scene(args.scene)
+    except SceneError as error:
+        raise CommandError(str(error)) from None
+    params = _render_overrides(args, scene.render)
+    with _PhaseBars(args.quiet) as progress:
+        outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, progress=progress)
+    if not args.quiet:
+        stats = outputs.stats
+        r = stats["render"]
+        print(f"{scene.name}: {stats['cloud_particles']:,} cloud particles at step {scene.steps}; "
+              f"{r['frames']} frames ({r['rendered_now']} rendered now, {r['resumed']} kept from an earlier run)")
+        print(f"wrote {outputs.video}, {outputs.contact_sheet}, {Path(args.out) / 'frames'}/, "
+              f"{Path(args.out) / 'stats.json'}")
+
+
 def _ensure_dir(path: Path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -185,6 +236,23 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
     simulate.add_argument("--quiet", action="store_true", help="no progress bars or summary")
     simulate.set_defaults(handler=_simulate_command)
+
+    run = commands.add_parser(
+        "run", help="the main job: simulate a scene and render its animation",
+        description="Simulate a preset or scene file and render its animation: frames/*.png, animation.mp4, "
+                    "animation.gif, contact_sheet.png, stats.json (with render timings), density_map.png and "
+                    "counts.png in --out. A rerun of the same command keeps the frames already rendered.")
+    run.add_argument("scene", metavar="PRESET_OR_FILE", help="a preset name (see 'cumuliform presets') or a .toml file")
+    run.add_argument("--out", default="out/run", help="output directory (default: out/run)")
+    run.add_argument("--resolution", metavar="WxH", help="image size, e.g. 1280x720 (default: [render] width x height)")
+    run.add_argument("--every", type=_int_at_least(1), metavar="N", help="render every N-th step")
+    run.add_argument("--frames", metavar="START:END", help="steps to render: START:END, START:, :END or one STEP")
+    run.add_argument("--view", choices=("side", "above", "below"), help="camera view")
+    run.add_argument("--shading", choices=("physical", "paper"), help="shading model")
+    run.add_argument("--exr", action="store_true", help="also write float OpenEXR frames")
+    run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    run.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    run.set_defaults(handler=_run_command)
     return parser
 
 

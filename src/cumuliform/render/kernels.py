@@ -1,0 +1,556 @@
+"""Compiled kernels of the volume renderer: small functions of arrays and scalars, no configuration objects.
+
+Index conventions: grids are ``a[k, j, i]`` (z, y, x). A world point ``p`` has *voxel-centre coordinates*
+``u = (p - origin) / h - 0.5`` (x, y, z order), so voxel ``[k, j, i]``'s centre is ``u = (i, j, k)``. Sampling is
+trilinear between voxel centres and clamps to the edge values outside them (as Mitsuba's ``gridvolume`` with
+``wrap_mode = "clamp"``); outside the grid's box ``[origin, origin + h (nx, ny, nz)]`` the medium is empty.
+
+Kernels:
+
+* ``sweep_optical_depth``: optical depth from every voxel centre toward a direction, to the grid's boundary, by
+  one sweep plane by plane away from that direction (the planes are those of the array's axis 0: callers permute
+  the grid so that axis 0 is the direction's dominant axis). Each voxel's ray is followed back to the previous
+  plane, whose optical depth and extinction are interpolated bilinearly there; the segment in between is
+  integrated with the trapezoid rule. A ray that leaves through a side face before reaching the previous plane
+  gets its own voxel's extinction over the part of the step inside the box. Sequential over planes, parallel
+  within a plane.
+* ``march_optical_depth``: the same optical depths by marching a ray per voxel (slow; the tests' reference).
+* ``occupancy``: one flag per brick of ``BRICK`` voxels: whether any trilinear sample inside the brick can be
+  non-zero. The camera march skips empty bricks.
+* ``below_radiance``: per grid column, the radiance reaching cloud bases from below (lit ground, or sky).
+* ``render_kernel``: the camera ray march, parallel over image rows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = [
+    "BRICK", "sweep_optical_depth", "march_optical_depth", "occupancy", "below_radiance", "render_kernel",
+    "box_interval",
+]
+
+BRICK = 8
+"""Edge (voxels) of the bricks of the empty-space skipping."""
+
+INV_4PI = 1.0 / (4.0 * math.pi)
+INV_PI = 1.0 / math.pi
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _axis(u, n):
+    """Clamped lower index, upper index and fraction of coordinate ``u`` on an axis of ``n`` samples."""
+    if u <= 0.0:
+        return 0, 0, 0.0
+    top = n - 1.0
+    if u >= top:
+        return n - 1, n - 1, 0.0
+    i0 = int(u)
+    return i0, i0 + 1, u - i0
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _bilinear(a, j0, j1, fy, i0, i1, fx):
+    return (1.0 - fy) * ((1.0 - fx) * a[j0, i0] + fx * a[j0, i1]) + fy * ((1.0 - fx) * a[j1, i0] + fx * a[j1, i1])
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _bilinear_plane(a, k, j0, j1, fy, i0, i1, fx):
+    return (1.0 - fy) * ((1.0 - fx) * a[k, j0, i0] + fx * a[k, j0, i1]) + fy * (
+        (1.0 - fx) * a[k, j1, i0] + fx * a[k, j1, i1]
+    )
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _trilinear(a, k0, k1, fz, j0, j1, fy, i0, i1, fx):
+    return (1.0 - fz) * _bilinear_plane(a, k0, j0, j1, fy, i0, i1, fx) + fz * _bilinear_plane(
+        a, k1, j0, j1, fy, i0, i1, fx
+    )
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _slab(o, d, lo, hi, t0, t1):
+    if d != 0.0:
+        inv = 1.0 / d
+        ta = (lo - o) * inv
+        tb = (hi - o) * inv
+        if ta > tb:
+            ta, tb = tb, ta
+        return max(t0, ta), min(t1, tb)
+    if o < lo or o > hi:
+        return 1.0, -1.0
+    return t0, t1
+
+
+@njit(cache=True, fastmath=True)
+def box_interval(ox, oy, oz, dx, dy, dz, lox, loy, loz, hix, hiy, hiz):
+    """Slab test: (t_enter, t_exit) of the ray o + t d with the box [lo, hi]; t_enter > t_exit when it misses."""
+    t0, t1 = _slab(float(ox), float(dx), float(lox), float(hix), -1e300, 1e300)
+    t0, t1 = _slab(float(oy), float(dy), float(loy), float(hiy), t0, t1)
+    t0, t1 = _slab(float(oz), float(dz), float(loz), float(hiz), t0, t1)
+    return t0, t1
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _catmull_rom(t):
+    t2 = t * t
+    t3 = t2 * t
+    return (-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1.0, -1.5 * t3 + 2.0 * t2 + 0.5 * t, 0.5 * t3 - 0.5 * t2)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _cubic_plane(a, k, q1, q2):
+    """Catmull-Rom interpolation of plane ``a[k]`` at (q1, q2) (clamped to the centres), limited to the range of
+    the four nearest values (no overshoot, so no negative optical depth)."""
+    n1 = a.shape[1]
+    n2 = a.shape[2]
+    q1 = min(max(q1, 0.0), n1 - 1.0)
+    q2 = min(max(q2, 0.0), n2 - 1.0)
+    j = min(int(q1), n1 - 1)
+    i = min(int(q2), n2 - 1)
+    w0, w1, w2, w3 = _catmull_rom(q1 - j)
+    v0, v1, v2, v3 = _catmull_rom(q2 - i)
+    acc = 0.0
+    for m in range(4):
+        jj = min(max(j - 1 + m, 0), n1 - 1)
+        row = (v0 * a[k, jj, max(i - 1, 0)] + v1 * a[k, jj, i] + v2 * a[k, jj, min(i + 1, n2 - 1)]
+               + v3 * a[k, jj, min(i + 2, n2 - 1)])
+        if m == 0:
+            acc += w0 * row
+        elif m == 1:
+            acc += w1 * row
+        elif m == 2:
+            acc += w2 * row
+        else:
+            acc += w3 * row
+    j1 = min(j + 1, n1 - 1)
+    i1 = min(i + 1, n2 - 1)
+    lo = min(min(a[k, j, i], a[k, j, i1]), min(a[k, j1, i], a[k, j1, i1]))
+    hi = max(max(a[k, j, i], a[k, j, i1]), max(a[k, j1, i], a[k, j1, i1]))
+    return min(max(acc, lo), hi)
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def sweep_optical_depth(density, scale, h, d0, d1, d2):
+    """Optical depth (float32, same shape) from every voxel centre along the unit direction (d0, d1, d2), given in
+    the array's axis order, to the box boundary, for extinction ``scale * density``. Requires
+    ``|d0| >= max(|d1|, |d2|)`` (axis 0 dominant) and ``d0 != 0``.
+
+    The previous plane's optical depth is interpolated with a clamped Catmull-Rom cubic: bilinear interpolation
+    of the (convex) optical depth near a lit surface overestimates it; measured on the validation cloud with an
+    oblique sun, bilinear made the sunlit voxels (tau < 4) 5 % too dark against a fine per-voxel march, the
+    cubic 0.2 %. Its extinction is interpolated bilinearly (the trilinear field's own values)."""
+    n0, n1, n2 = density.shape
+    tau = np.empty((n0, n1, n2), dtype=np.float32)
+    a0 = abs(d0)
+    length = h / a0  # path length between two planes
+    o1 = d1 / a0  # offset (voxels) on the previous plane
+    o2 = d2 / a0
+    step = 1 if d0 > 0.0 else -1
+    first = n0 - 1 if d0 > 0.0 else 0
+    # the plane nearest the direction: half a voxel to the face (constant extinction beyond the last centre)
+    for j in prange(n1):
+        for i in range(n2):
+            tau[first, j, i] = scale * density[first, j, i] * 0.5 * length
+    for m in range(1, n0):
+        k = first - step * m
+        prev = k + step
+        for j in prange(n1):
+            q1 = j + o1
+            f1 = 1.0
+            if q1 > n1 - 0.5:
+                f1 = (n1 - 0.5 - j) / o1
+            elif q1 < -0.5:
+                f1 = (-0.5 - j) / o1
+            j0, j1, fy = _axis(q1, n1)
+            for i in range(n2):
+                q2 = i + o2
+                f = f1
+                if q2 > n2 - 0.5:
+                    f = min(f, (n2 - 0.5 - i) / o2)
+                elif q2 < -0.5:
+                    f = min(f, (-0.5 - i) / o2)
+                here = scale * density[k, j, i]
+                if f < 1.0:
+                    tau[k, j, i] = here * length * f
+                else:
+                    i0, i1, fx = _axis(q2, n2)
+                    tp = _cubic_plane(tau, prev, q1, q2)
+                    sp = scale * _bilinear_plane(density, prev, j0, j1, fy, i0, i1, fx)
+                    tau[k, j, i] = tp + 0.5 * length * (here + sp)
+    return tau
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def march_optical_depth(density, scale, h, dx, dy, dz, step_voxels):
+    """Reference for ``sweep_optical_depth``: from every voxel centre, march toward the unit world direction
+    (dx, dy, dz) with midpoint steps of ``step_voxels`` voxels and trilinear sampling, to the box boundary."""
+    nz, ny, nx = density.shape
+    tau = np.empty((nz, ny, nx), dtype=np.float32)
+    hx = nx - 0.5
+    hy = ny - 0.5
+    hz = nz - 0.5
+    for k in prange(nz):
+        for j in range(ny):
+            for i in range(nx):
+                # exit distance (in voxels) from the centre through the box [-0.5, n - 0.5]
+                t0, t1 = box_interval(i, j, k, dx, dy, dz, -0.5, -0.5, -0.5, hx, hy, hz)
+                n = max(1, int(math.ceil(t1 / step_voxels)))
+                dt = t1 / n
+                acc = 0.0
+                for s in range(n):
+                    t = (s + 0.5) * dt
+                    i0, i1, fx = _axis(i + t * dx, nx)
+                    j0, j1, fy = _axis(j + t * dy, ny)
+                    k0, k1, fz = _axis(k + t * dz, nz)
+                    acc += _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+                tau[k, j, i] = scale * acc * dt * h
+    return tau
+
+
+@njit(cache=True, parallel=True)
+def occupancy(density, brick):
+    """uint8 (ceil(nz/B), ceil(ny/B), ceil(nx/B)): 1 where voxels [bB, (b+1)B] (inclusive, the trilinear
+    footprint of the brick's coordinate range [bB, (b+1)B)) hold any non-zero value."""
+    nz, ny, nx = density.shape
+    mz = (nz + brick - 1) // brick
+    my = (ny + brick - 1) // brick
+    mx = (nx + brick - 1) // brick
+    occ = np.zeros((mz, my, mx), dtype=np.uint8)
+    for b in prange(mz * my):
+        bz = b // my
+        by = b % my
+        for bx in range(mx):
+            found = False
+            for k in range(bz * brick, min(nz, (bz + 1) * brick + 1)):
+                for j in range(by * brick, min(ny, (by + 1) * brick + 1)):
+                    for i in range(bx * brick, min(nx, (bx + 1) * brick + 1)):
+                        if density[k, j, i] != 0.0:
+                            found = True
+                            break
+                    if found:
+                        break
+                if found:
+                    break
+            if found:
+                occ[bz, by, bx] = 1
+    return occ
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _ms_transmittance(tau, oct_a, oct_b):
+    """Octave-summed transmittance sum_i a^i exp(-b^i tau), normalised to 1 at tau = 0."""
+    acc = 0.0
+    norm = 0.0
+    for o in range(oct_a.shape[0]):
+        acc += oct_a[o] * math.exp(-oct_b[o] * tau)
+        norm += oct_a[o]
+    return acc / norm
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _pick(m, a, b, c):
+    if m == 0:
+        return a
+    if m == 1:
+        return b
+    return c
+
+
+@njit(cache=True, fastmath=True)
+def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma_here):
+    """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order) and
+    extinction ``sigma_here`` (1/m) there; ``h`` is the voxel edge (m).
+
+    ``tau_p`` is the sweep's result in its own layout (axis 0 = the sun's dominant axis): ``tau_p``'s axis m is the
+    density's axis ``perm[m]`` (``iperm`` is the inverse), and ``sp`` the sun direction in ``tau_p``'s axis
+    order. The ray is followed to the next plane of voxel centres toward the sun, where the sweep's optical depth
+    is interpolated (clamped Catmull-Rom, as in the sweep) and the segment in between is added by the trapezoid
+    rule. Interpolating the optical depth trilinearly instead would overestimate it at lit surfaces (it is convex
+    along the ray): 2.5 % too dark a single-scattering image of the validation cloud."""
+    n0, n1, n2 = tau_p.shape
+    v0 = _pick(perm[0], uz, uy, ux)
+    v1 = _pick(perm[1], uz, uy, ux)
+    v2 = _pick(perm[2], uz, uy, ux)
+    d0 = sp[0]
+    a0 = abs(d0)
+    if d0 > 0.0:
+        plane = int(math.floor(v0)) + 1
+        dist = plane - v0
+        if plane > n0 - 1:
+            return sigma_here * h * max(n0 - 0.5 - v0, 0.0) / a0
+    else:
+        plane = int(math.ceil(v0)) - 1
+        dist = v0 - plane
+        if plane < 0:
+            return sigma_here * h * max(v0 + 0.5, 0.0) / a0
+    t = dist / a0  # voxels along the ray to the plane
+    q1 = v1 + t * sp[1]
+    q2 = v2 + t * sp[2]
+    f = 1.0
+    if q1 > n1 - 0.5:
+        f = min(f, (n1 - 0.5 - v1) / (t * sp[1]))
+    elif q1 < -0.5:
+        f = min(f, (-0.5 - v1) / (t * sp[1]))
+    if q2 > n2 - 0.5:
+        f = min(f, (n2 - 0.5 - v2) / (t * sp[2]))
+    elif q2 < -0.5:
+        f = min(f, (-0.5 - v2) / (t * sp[2]))
+    if f < 1.0:
+        return sigma_here * h * max(f, 0.0) * t
+    tq = _cubic_plane(tau_p, plane, q1, q2)
+    fplane = float(plane)
+    nz, ny, nx = density.shape
+    k0, k1, fz = _axis(_pick(iperm[0], fplane, q1, q2), nz)
+    j0, j1, fy = _axis(_pick(iperm[1], fplane, q1, q2), ny)
+    i0, i1, fx = _axis(_pick(iperm[2], fplane, q1, q2), nx)
+    sq = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+    return tq + 0.5 * h * (sigma_here + sq) * t
+
+
+@njit(cache=True, fastmath=True)
+def _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, density, scale, origin, h, sx, sy, sz):
+    """Optical depth toward the sun from ground point (gx, gy, 0): from where the sun ray enters the grid (0 when
+    it misses the grid)."""
+    nz, ny, nx = density.shape
+    lox, loy, loz = origin[0], origin[1], origin[2]
+    t0, t1 = box_interval(gx, gy, 0.0, sx, sy, sz, lox, loy, loz, lox + h * nx, loy + h * ny, loz + h * nz)
+    if t1 <= max(t0, 0.0):
+        return 0.0
+    t = max(t0, 0.0)
+    ux = (gx + t * sx - lox) / h - 0.5
+    uy = (gy + t * sy - loy) / h - 0.5
+    uz = (t * sz - loz) / h - 0.5
+    i0, i1, fx = _axis(ux, nx)
+    j0, j1, fy = _axis(uy, ny)
+    k0, k1, fz = _axis(uz, nz)
+    sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+    return sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, sun_dir, amb_k, oct_a,
+                  oct_b):
+    """Light factors of the Lambertian ground at (gx, gy, 0): (sun, sky) such that its radiance in channel c is
+    ``albedo[c] / pi (E_sun[c] sun + pi L_sky[c] sky)``: ``sun`` is cos(sun zenith) times the octave-summed
+    transmittance toward the sun, ``sky`` is exp(-amb_k tau) of the grid column above the point."""
+    ny, nx = tau_col.shape
+    sz = sun_dir[2]
+    sun = 0.0
+    if sz > 0.0:
+        tau = _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, density, scale, origin, h, sun_dir[0], sun_dir[1],
+                                sz)
+        sun = sz * _ms_transmittance(tau, oct_a, oct_b)
+    ux = (gx - origin[0]) / h
+    uy = (gy - origin[1]) / h
+    col = 0.0
+    if 0.0 <= ux <= nx and 0.0 <= uy <= ny:
+        i0, i1, fx = _axis(ux - 0.5, nx)
+        j0, j1, fy = _axis(uy - 0.5, ny)
+        col = _bilinear(tau_col, j0, j1, fy, i0, i1, fx)
+    return sun, math.exp(-amb_k * col)
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def below_radiance(tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, sun_dir, sun_irr, sky_rad, albedo,
+                   has_ground, amb_k, oct_a, oct_b):
+    """float32 (3, ny, nx): radiance arriving at the cloud from below each column centre: the lit ground's, or
+    the sky's when there is no ground."""
+    ny, nx = tau_col.shape
+    out = np.empty((3, ny, nx), dtype=np.float32)
+    for j in prange(ny):
+        gy = origin[1] + (j + 0.5) * h
+        for i in range(nx):
+            gx = origin[0] + (i + 0.5) * h
+            if has_ground:
+                sun, sky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, sun_dir,
+                                         amb_k, oct_a, oct_b)
+                for c in range(3):
+                    out[c, j, i] = albedo[c] * INV_PI * (sun_irr[c] * sun + math.pi * sky_rad[c] * sky)
+            else:
+                for c in range(3):
+                    out[c, j, i] = sky_rad[c]
+    return out
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _hash01(seed, a, b):
+    """Deterministic uniform [0, 1) from (seed, a, b): a 32-bit integer hash (lowbias32 by C. Wellons)."""
+    m = np.uint64(0xFFFFFFFF)
+    x = (np.uint64(seed) * np.uint64(0x9E3779B1) + np.uint64(a) * np.uint64(0x85EBCA77)
+         + np.uint64(b) * np.uint64(0xC2B2AE3D)) & m
+    x ^= x >> np.uint64(16)
+    x = (x * np.uint64(0x7FEB352D)) & m
+    x ^= x >> np.uint64(15)
+    x = (x * np.uint64(0x846CA68B)) & m
+    x ^= x >> np.uint64(16)
+    return float(x) / 4294967296.0
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _hg(c, g):
+    d = 1.0 + g * g - 2.0 * g * c
+    return INV_4PI * (1.0 - g * g) / (d * math.sqrt(d))
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick, origin, h,
+                  cam_pos, forward, right, true_up, tan_half, width, height,
+                  sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
+                  albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, amb_k, use_ambient,
+                  step, jitter, seed, min_transmittance, out):
+    """Ray-march every pixel; writes linear RGB radiance into ``out`` (height, width, 3) float32.
+
+    Per segment of length dt with extinction sigma (sampled at its midpoint), the radiance gains
+    ``T albedo J (1 - exp(-sigma dt))`` and ``T`` is multiplied by ``exp(-sigma dt)`` (exact for a constant source
+    over the segment, so optically thick voxels stay stable), where the source is::
+
+        J = E_sun sum_o a_o p(cos; c_o g) exp(-b_o tau_sun) + 1/2 [L_sky exp(-k tau_up) + L_below exp(-k tau_down)]
+
+    Segments lie on a lattice of spacing ``step`` offset by a per-pixel jitter in [0, 1) (0 without jitter), clipped
+    to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly.
+    """
+    nz, ny, nx = density.shape
+    mz, my, mx = occ.shape
+    lox = origin[0]
+    loy = origin[1]
+    loz = origin[2]
+    hix = lox + h * nx
+    hiy = loy + h * ny
+    hiz = loz + h * nz
+    inv_h = 1.0 / h
+    aspect = width / height
+    n_oct = oct_a.shape[0]
+    sx = sun_dir[0]
+    sy = sun_dir[1]
+    sz = sun_dir[2]
+    for row in prange(height):
+        phase = np.empty(n_oct, dtype=np.float64)
+        yv = (1.0 - 2.0 * (row + 0.5) / height) * tan_half
+        for col in range(width):
+            xv = (2.0 * (col + 0.5) / width - 1.0) * tan_half * aspect
+            dx = forward[0] + xv * right[0] + yv * true_up[0]
+            dy = forward[1] + xv * right[1] + yv * true_up[1]
+            dz = forward[2] + xv * right[2] + yv * true_up[2]
+            norm = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx *= norm
+            dy *= norm
+            dz *= norm
+            ox = cam_pos[0]
+            oy = cam_pos[1]
+            oz = cam_pos[2]
+            # ground hit
+            t_ground = 1e300
+            if has_ground and dz < 0.0 and oz > 0.0:
+                t_ground = -oz / dz
+            cos_theta = sx * dx + sy * dy + sz * dz
+            for o in range(n_oct):
+                gf = g_forward * oct_c[o]
+                gb = g_back * oct_c[o]
+                phase[o] = oct_a[o] * ((1.0 - back_weight) * _hg(cos_theta, gf) + back_weight * _hg(cos_theta, gb))
+            r = 0.0
+            g = 0.0
+            b = 0.0
+            trans = 1.0
+            t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lox, loy, loz, hix, hiy, hiz)
+            t_a = max(t0, 0.0)
+            t_b = min(t1, t_ground)
+            if t_b > t_a:
+                u = _hash01(seed, row, col) if jitter else 0.0
+                # next lattice boundary above t_a
+                t_lo = t_a
+                t_hi = t_a + u * step
+                if t_hi <= t_lo:
+                    t_hi += step
+                while t_lo < t_b:
+                    # empty-space skipping at the start of the segment
+                    ux = (ox + t_lo * dx - lox) * inv_h - 0.5
+                    uy = (oy + t_lo * dy - loy) * inv_h - 0.5
+                    uz = (oz + t_lo * dz - loz) * inv_h - 0.5
+                    bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
+                    by = min(max(int(math.floor(uy / brick)), 0), my - 1)
+                    bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+                    if occ[bz, by, bx] == 0:
+                        t_next = t_b
+                        if dx > 0.0 and bx < mx - 1:
+                            t_next = min(t_next, t_lo + ((bx + 1) * brick - ux) * h / dx)
+                        elif dx < 0.0 and bx > 0:
+                            t_next = min(t_next, t_lo + (bx * brick - ux) * h / dx)
+                        if dy > 0.0 and by < my - 1:
+                            t_next = min(t_next, t_lo + ((by + 1) * brick - uy) * h / dy)
+                        elif dy < 0.0 and by > 0:
+                            t_next = min(t_next, t_lo + (by * brick - uy) * h / dy)
+                        if dz > 0.0 and bz < mz - 1:
+                            t_next = min(t_next, t_lo + ((bz + 1) * brick - uz) * h / dz)
+                        elif dz < 0.0 and bz > 0:
+                            t_next = min(t_next, t_lo + (bz * brick - uz) * h / dz)
+                        t_next += 1e-6 * h
+                        if t_next >= t_b:
+                            break
+                        t_lo = t_next
+                        n = math.floor((t_lo - t_a) / step - u) + 1.0
+                        t_hi = t_a + (n + u) * step
+                        if t_hi <= t_lo:
+                            t_hi += step
+                        continue
+                    seg_end = min(t_hi, t_b)
+                    dt = seg_end - t_lo
+                    tm = 0.5 * (t_lo + seg_end)
+                    ux = (ox + tm * dx - lox) * inv_h - 0.5
+                    uy = (oy + tm * dy - loy) * inv_h - 0.5
+                    uz = (oz + tm * dz - loz) * inv_h - 0.5
+                    i0, i1, fx = _axis(ux, nx)
+                    j0, j1, fy = _axis(uy, ny)
+                    k0, k1, fz = _axis(uz, nz)
+                    sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+                    if sigma > 0.0:
+                        ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
+                        sun = 0.0
+                        for o in range(n_oct):
+                            sun += phase[o] * math.exp(-oct_b[o] * ts)
+                        jr = sun * sun_irr[0]
+                        jg = sun * sun_irr[1]
+                        jb = sun * sun_irr[2]
+                        if use_ambient:
+                            if amb_k > 0.0:
+                                tu = _trilinear(tau_up, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+                                tc = _bilinear(tau_col, j0, j1, fy, i0, i1, fx)
+                                up = 0.5 * math.exp(-amb_k * tu)
+                                down = 0.5 * math.exp(-amb_k * max(tc - tu, 0.0))
+                            else:
+                                up = 0.5
+                                down = 0.5
+                            jr += up * sky_rad[0] + down * _bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx)
+                            jg += up * sky_rad[1] + down * _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx)
+                            jb += up * sky_rad[2] + down * _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx)
+                        ext = math.exp(-sigma * dt)
+                        w = trans * albedo * (1.0 - ext)
+                        r += w * jr
+                        g += w * jg
+                        b += w * jb
+                        trans *= ext
+                        if trans < min_transmittance:
+                            trans = 0.0
+                            break
+                    t_lo = seg_end
+                    t_hi = seg_end + step
+            # background: the ground where the ray meets it, else the sky
+            if trans > 0.0:
+                if t_ground < 1e300:
+                    gx = ox + t_ground * dx
+                    gy = oy + t_ground * dy
+                    gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h,
+                                               sun_dir, amb_k, oct_a, oct_b)
+                    r += trans * ground_albedo[0] * INV_PI * (sun_irr[0] * gsun + math.pi * sky_rad[0] * gsky)
+                    g += trans * ground_albedo[1] * INV_PI * (sun_irr[1] * gsun + math.pi * sky_rad[1] * gsky)
+                    b += trans * ground_albedo[2] * INV_PI * (sun_irr[2] * gsun + math.pi * sky_rad[2] * gsky)
+                elif has_sky:
+                    r += trans * sky_rad[0]
+                    g += trans * sky_rad[1]
+                    b += trans * sky_rad[2]
+            out[row, col, 0] = r
+            out[row, col, 1] = g
+            out[row, col, 2] = b

@@ -1,0 +1,304 @@
+"""``render``: a cloud-water grid, a camera and the lights in, a linear HDR image out.
+
+Two shadings share one integrator (emission-absorption along each camera ray, accumulated front to back):
+
+``"physical"`` (default)
+    Extinction ``sigma_t = extinction_per_qc * q_c``; scattering ``sigma_s = albedo * sigma_t``. The sunlight
+    reaching every voxel is precomputed by one plane-by-plane sweep away from the sun (optical depth ``tau_sun``).
+    Along a camera ray, each segment of length ``dt`` (sampled trilinearly at its midpoint) adds
+    ``T * albedo * J * (1 - exp(-sigma_t dt))`` and multiplies the transmittance ``T`` by ``exp(-sigma_t dt)``, with
+    the source::
+
+        J = E_sun * sum_{o < N} a^o p(cos; c^o g) exp(-b^o tau_sun)                  (sun, octaves)
+            + 1/2 L_sky exp(-k tau_up) + 1/2 L_below exp(-k tau_down)                  (ambient)
+
+    ``p`` is the two-lobe Henyey-Greenstein phase function; the octave sum (Wrenninge et al., "Oz: The Great and
+    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering; ``N = 1`` (``multiple_scattering=False``) is
+    exact single scattering of the sun. ``tau_up``/``tau_down``: optical depth straight up/down to the grid's
+    boundary; ``L_below``: the lit ground's radiance under the column (or the sky without a ground).
+``"paper"``
+    Abdukadir et al. section 6.3: emission-absorption volume rendering with primary (single) scattering of light
+    from one direction (the sun), voxels blended back to front. Implemented as the same integrator with: one
+    sample per voxel slice (step = 1 voxel, no jitter), single scattering (``N = 1``), an isotropic phase
+    function and an unoccluded ambient term ``1/2 (L_sky + L_below)`` (``k = 0``). Front-to-back accumulation of
+    ``alpha_i = 1 - exp(-sigma_t h)``, ``colour_i = albedo J_i`` is algebraically the same image as back-to-front
+    "over" blending of the same slices (``tests/test_render.py`` checks it against a NumPy back-to-front loop).
+
+After the cloud, a ray adds ``T`` times the ground's radiance where it meets the plane z = 0, else the sky's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numba
+import numpy as np
+
+from cumuliform.render import kernels
+from cumuliform.render.camera import Camera
+from cumuliform.render.lights import Ground, Sky, Sun
+from cumuliform.validation import as_int, as_real, as_seed
+
+__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADINGS", "EXTINCTION_PER_QC"]
+
+SHADINGS = ("physical", "paper")
+
+EXTINCTION_PER_QC = 100.0
+"""Default extinction (1/m) per unit cloud-water mixing ratio (kg/kg): sigma_t = 100 q_c, so q_c = 0.5 g/kg gives
+0.05 /m (a 20 m mean free path). From sigma_t = 3 LWC / (2 rho_w r_e) with LWC = rho_air q_c, rho_air = 1.0 kg/m^3,
+rho_w = 1000 kg/m^3 and an effective droplet radius r_e = 15 micrometres (geometric-optics extinction efficiency
+2)."""
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Every knob of ``render``; the defaults make the pictures in docs/rendering.md.
+
+    ``"paper"`` shading uses only ``extinction_per_qc``, ``albedo``, ``min_transmittance`` and ``threads``.
+    """
+
+    extinction_per_qc: float = EXTINCTION_PER_QC
+    """sigma_t (1/m) per q_c (kg/kg)."""
+    albedo: float = 0.99
+    """Single-scattering albedo sigma_s / sigma_t, in [0, 1]."""
+    g_forward: float = 0.8
+    """Henyey-Greenstein asymmetry of the forward lobe (the silver lining), in (-1, 1)."""
+    g_back: float = -0.3
+    """Asymmetry of the backward lobe, in (-1, 1)."""
+    back_weight: float = 0.2
+    """Weight w of the back lobe: p = (1 - w) HG(g_forward) + w HG(g_back); in [0, 1]."""
+    multiple_scattering: bool = True
+    """Approximate multiple scattering by octaves; False: single scattering only (``octaves`` ignored)."""
+    octaves: int = 4
+    """N of the octave sum (1..16); 1 is single scattering."""
+    octave_scattering: float = 0.5
+    """a: octave o scatters a^o sigma_s (0 < a <= 1)."""
+    octave_extinction: float = 0.5
+    """b: octave o sees the sun through b^o tau_sun (0 < b <= 1). Wrenninge: keep a <= b."""
+    octave_phase: float = 0.5
+    """c: octave o uses the asymmetries c^o g (0 <= c <= 1): deeper light is more diffuse."""
+    ambient_attenuation: float = 0.5
+    """k: ambient light reaches a point through exp(-k tau) of the column above (sky) and below (ground);
+    0 leaves it unoccluded. Also dims the sky light on the ground under the cloud. >= 0."""
+    step_voxels: float = 0.5
+    """Camera-ray step, in voxels (0.05..4)."""
+    jitter: bool = True
+    """Offset each pixel's step lattice by a hashed random fraction of a step (no banding; deterministic)."""
+    seed: int = 0
+    """Seed of the jitter."""
+    min_transmittance: float = 1e-3
+    """A ray stops once its transmittance falls below this (0 disables; < 0.1)."""
+    threads: int | None = None
+    """Numba threads for the kernels; None keeps ``numba.get_num_threads()``."""
+
+    def __post_init__(self) -> None:
+        s = object.__setattr__
+        s(self, "extinction_per_qc", as_real("settings.extinction_per_qc", self.extinction_per_qc, 0.0, 1e9))
+        s(self, "albedo", as_real("settings.albedo", self.albedo, 0.0, 1.0))
+        s(self, "g_forward", as_real("settings.g_forward", self.g_forward, -0.99, 0.99))
+        s(self, "g_back", as_real("settings.g_back", self.g_back, -0.99, 0.99))
+        s(self, "back_weight", as_real("settings.back_weight", self.back_weight, 0.0, 1.0))
+        if not isinstance(self.multiple_scattering, (bool, np.bool_)):
+            raise ValueError(f"settings.multiple_scattering must be a bool, got {self.multiple_scattering!r}")
+        s(self, "multiple_scattering", bool(self.multiple_scattering))
+        s(self, "octaves", as_int("settings.octaves", self.octaves, 1, 16))
+        s(self, "octave_scattering", as_real("settings.octave_scattering", self.octave_scattering, 1e-6, 1.0))
+        s(self, "octave_extinction", as_real("settings.octave_extinction", self.octave_extinction, 1e-6, 1.0))
+        s(self, "octave_phase", as_real("settings.octave_phase", self.octave_phase, 0.0, 1.0))
+        s(self, "ambient_attenuation", as_real("settings.ambient_attenuation", self.ambient_attenuation, 0.0, 1e3))
+        s(self, "step_voxels", as_real("settings.step_voxels", self.step_voxels, 0.05, 4.0))
+        if not isinstance(self.jitter, (bool, np.bool_)):
+            raise ValueError(f"settings.jitter must be a bool, got {self.jitter!r}")
+        s(self, "jitter", bool(self.jitter))
+        try:
+            s(self, "seed", as_seed(self.seed))
+        except ValueError as err:
+            raise ValueError(f"settings.{err}") from None
+        s(self, "min_transmittance", as_real("settings.min_transmittance", self.min_transmittance, 0.0, 0.1))
+        if self.threads is not None:
+            s(self, "threads", as_int("settings.threads", self.threads, 1, numba.config.NUMBA_NUM_THREADS))
+
+    def replace(self, **changes: object) -> RenderSettings:
+        return replace(self, **changes)
+
+
+def grid_frame(grid: object, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, float]:
+    """``(origin (3,), voxel_size)`` of ``grid``: any object with ``origin`` and ``voxel_size`` attributes (such as
+    ``cumuliform.volume.GridSpec``) or an ``(origin, voxel_size)`` pair. If the object has a ``shape`` it must
+    equal ``shape``."""
+    if hasattr(grid, "origin") and hasattr(grid, "voxel_size"):
+        origin, size = getattr(grid, "origin"), getattr(grid, "voxel_size")
+        gshape = getattr(grid, "shape", None)
+        if gshape is not None and shape is not None and tuple(int(n) for n in gshape) != tuple(shape):
+            raise ValueError(f"grid shape {tuple(gshape)} does not match density shape {tuple(shape)} (nz, ny, nx)")
+    else:
+        try:
+            origin, size = grid  # type: ignore[misc]
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"grid must have origin and voxel_size attributes or be an (origin, voxel_size) pair, got {grid!r}"
+            ) from None
+    try:
+        o = np.array(origin, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        o = np.zeros(0)
+    if o.shape != (3,) or not np.isfinite(o).all():
+        raise ValueError(f"grid origin must be three finite numbers (x, y, z), got {origin!r}")
+    h = as_real("grid voxel_size", size, 0.0, math.inf)
+    if h <= 0.0:
+        raise ValueError(f"grid voxel_size must be > 0 metres, got {h!r}")
+    return o, h
+
+
+def _check_density(density: object) -> np.ndarray:
+    if not isinstance(density, np.ndarray):
+        raise ValueError(f"density must be a numpy array (nz, ny, nx), got {type(density).__name__}")
+    if density.ndim != 3:
+        raise ValueError(f"density must be a 3-D array (nz, ny, nx), got shape {density.shape}")
+    if min(density.shape) < 1:
+        raise ValueError(f"density must have at least one voxel on every axis, got shape {density.shape}")
+    if not np.issubdtype(density.dtype, np.floating) and not np.issubdtype(density.dtype, np.integer):
+        raise ValueError(f"density must hold real numbers, got dtype {density.dtype}")
+    d = np.ascontiguousarray(density, dtype=np.float32)
+    lo, hi = float(d.min()), float(d.max())
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ValueError("density must be finite (found NaN or inf)")
+    if lo < 0.0:
+        raise ValueError(f"density must be non-negative (cloud-water mixing ratio, kg/kg), found {lo:g}")
+    return d
+
+
+def _sweep_layout(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(perm, iperm, comps): the sweep's axis order for a world direction: its axis m is the density's axis
+    ``perm[m]`` (0 = z, 1 = y, 2 = x), axis 0 the direction's dominant one; ``comps`` the direction in that order."""
+    comps = np.array([direction[2], direction[1], direction[0]])  # array axis order (z, y, x)
+    axis = int(np.argmax(np.abs(comps)))
+    perm = np.array([axis] + [a for a in range(3) if a != axis], dtype=np.int64)
+    return perm, np.argsort(perm).astype(np.int64), comps[perm].astype(np.float64)
+
+
+def _sweep(density: np.ndarray, scale: float, h: float, direction: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(tau_p, perm, iperm, comps): optical depth toward ``direction`` (world, unit) of every voxel, in the
+    sweep's layout (see ``_sweep_layout``)."""
+    perm, iperm, comps = _sweep_layout(direction)
+    moved = density if perm[0] == 0 else np.ascontiguousarray(np.transpose(density, perm))
+    tau = kernels.sweep_optical_depth(moved, scale, h, comps[0], comps[1], comps[2])
+    return tau, perm, iperm, comps
+
+
+def sun_optical_depth(density: np.ndarray, grid: object, direction: object,
+                      extinction_per_qc: float = EXTINCTION_PER_QC) -> np.ndarray:
+    """Optical depth (float32, (nz, ny, nx)) from every voxel centre toward ``direction`` (toward the sun) to the
+    grid's boundary, by the plane-by-plane sweep."""
+    d = _check_density(density)
+    _, h = grid_frame(grid, d.shape)
+    direction = Sun(direction=direction).direction
+    k = as_real("extinction_per_qc", extinction_per_qc, 0.0, 1e9)
+    tau, perm, _, _ = _sweep(d, k, h, direction)
+    return np.ascontiguousarray(np.transpose(tau, np.argsort(perm)))
+
+
+class _Threads:
+    """Run with ``n`` Numba threads, then restore the previous count."""
+
+    def __init__(self, n: int | None) -> None:
+        self.n = n
+        self.before = 0
+
+    def __enter__(self) -> None:
+        if self.n is not None:
+            self.before = numba.get_num_threads()
+            numba.set_num_threads(self.n)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.n is not None:
+            numba.set_num_threads(self.before)
+
+
+def render(
+    density: np.ndarray,
+    grid: object,
+    camera: Camera,
+    sun: Sun | None = None,
+    sky: Sky | None = None,
+    ground: Ground | None = None,
+    shading: Literal["physical", "paper"] = "physical",
+    settings: RenderSettings | None = None,
+) -> np.ndarray:
+    """Linear HDR radiance, float32 (camera.height, camera.width, 3).
+
+    density: (nz, ny, nx) cloud-water mixing ratio q_c in kg/kg, >= 0, indexed [z, y, x].
+    grid:    ``GridSpec`` or anything with ``origin`` (world min corner of voxel [0, 0, 0], metres) and
+             ``voxel_size`` (metres); or an ``(origin, voxel_size)`` pair.
+    camera:  a ``Camera``.
+    sun, sky, ground: the lights; None leaves one out (no sun: no direct light; no sky: black background and no
+             ambient; no ground: rays and ambient from below see the sky).
+    shading: ``"physical"`` (default) or ``"paper"`` (see the module docstring).
+    settings: ``RenderSettings`` (defaults if None).
+    """
+    d = _check_density(density)
+    origin, h = grid_frame(grid, d.shape)
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a cumuliform.render.Camera, got {type(camera).__name__}")
+    for name, value, kind in (("sun", sun, Sun), ("sky", sky, Sky), ("ground", ground, Ground)):
+        if value is not None and not isinstance(value, kind):
+            raise ValueError(f"{name} must be a cumuliform.render.{kind.__name__} or None, got {type(value).__name__}")
+    if shading not in SHADINGS:
+        raise ValueError(f"shading must be one of {SHADINGS}, got {shading!r}")
+    if settings is None:
+        settings = RenderSettings()
+    if not isinstance(settings, RenderSettings):
+        raise ValueError(f"settings must be a cumuliform.render.RenderSettings or None, got {type(settings).__name__}")
+
+    k = settings.extinction_per_qc
+    if shading == "paper":
+        n_oct = 1
+        g_f, g_b, w_b = 0.0, 0.0, 0.0
+        amb_k = 0.0
+        step = h
+        jitter = False
+    else:
+        n_oct = settings.octaves if settings.multiple_scattering else 1
+        g_f, g_b, w_b = settings.g_forward, settings.g_back, settings.back_weight
+        amb_k = settings.ambient_attenuation
+        step = settings.step_voxels * h
+        jitter = settings.jitter
+    o = np.arange(n_oct, dtype=np.float64)
+    oct_a = settings.octave_scattering ** o
+    oct_b = settings.octave_extinction ** o
+    oct_c = settings.octave_phase ** o
+
+    sun_dir = np.array(sun.direction if sun is not None else (0.0, 0.0, 1.0), dtype=np.float64)
+    sun_irr = np.array(sun.irradiance if sun is not None else np.zeros(3), dtype=np.float64)
+    sky_rad = np.array(sky.radiance if sky is not None else np.zeros(3), dtype=np.float64)
+    ground_albedo = np.array(ground.albedo if ground is not None else np.zeros(3), dtype=np.float64)
+    use_ambient = sky is not None or ground is not None
+
+    with _Threads(settings.threads):
+        if sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0:
+            tau_p, perm, iperm, sp = _sweep(d, k, h, sun_dir)
+        else:
+            perm, iperm, sp = _sweep_layout(sun_dir)
+            tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
+        if amb_k > 0.0 and use_ambient:
+            tau_up = kernels.sweep_optical_depth(d, k, h, 1.0, 0.0, 0.0)
+            tau_col = np.ascontiguousarray(tau_up[0] + np.float32(0.5 * h * k) * d[0])
+        else:
+            tau_up = np.zeros((1, 1, 1), dtype=np.float32)
+            tau_col = np.zeros(d.shape[1:], dtype=np.float32)
+        below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, sun_irr, sky_rad, ground_albedo,
+                                       ground is not None, amb_k, oct_a, oct_b)
+        occ = kernels.occupancy(d, kernels.BRICK)
+        forward, right, true_up = camera.basis()
+        out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
+        kernels.render_kernel(
+            d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
+            camera.position.astype(np.float64), forward, right, true_up,
+            math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height,
+            sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
+            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, amb_k, use_ambient,
+            step, jitter, settings.seed, settings.min_transmittance, out,
+        )
+    return out

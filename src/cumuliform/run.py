@@ -1,0 +1,132 @@
+"""Running a scene end to end: simulate, then render every chosen step to a picture, then the video and sheet.
+
+Frames are written atomically and a rerun of the same scene skips the frames already on disk, so a killed run
+resumes where it stopped. A changed scene or [render] table never reuses stale frames: the frames folder records
+a hash of both and is emptied when it differs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cumuliform import __version__
+from cumuliform.atomic import save_json
+from cumuliform.export import contact_sheet, pick_contact_frames, write_exr, write_gif, write_mp4, write_png
+from cumuliform.hybrid import HybridSimulation
+from cumuliform.noise import save_map_png
+from cumuliform.render import render, tonemap
+from cumuliform.render.params import RenderParams
+from cumuliform.report import run_stats, save_counts_plot
+from cumuliform.scene import Scene
+from cumuliform.volume import FrameBuffers, animation_grid, frame_density
+
+Progress = Callable[[str, int, int], None]
+"""progress(phase, done, total) for "primitive", "genealogy" and "render"."""
+
+FRAME_FORMAT_VERSION = 1
+"""Bumped when a change to simulation or rendering changes the pictures, so old frames are not reused."""
+
+
+@dataclass
+class RunOutputs:
+    frames: list[Path]
+    steps: list[int]
+    video: Path | None
+    gif: Path | None
+    contact_sheet: Path
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def frame_path(out: Path, step: int) -> Path:
+    return out / "frames" / f"frame_{step:05d}.png"
+
+
+def _fingerprint(scene: Scene, params: RenderParams) -> str:
+    text = json.dumps({"scene": scene.to_dict(), "render": asdict(params), "format": FRAME_FORMAT_VERSION},
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _prepare_frames_dir(out: Path, fingerprint: str) -> None:
+    """Keep earlier frames only if they were made from the same scene and render settings."""
+    frames = out / "frames"
+    stamp = frames / ".scene-hash"
+    if frames.exists() and (not stamp.exists() or stamp.read_text().strip() != fingerprint):
+        shutil.rmtree(frames)
+    frames.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(fingerprint + "\n")
+
+
+def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = None, exr: bool = False,
+              gif: bool = True, threads: int | None = None, progress: Progress | None = None,
+              simulation: HybridSimulation | None = None) -> RunOutputs:
+    """Simulate ``scene`` and render its animation into ``out`` (frames/, animation.mp4, animation.gif,
+    contact_sheet.png, stats.json, density_map.png, counts.png). ``params`` overrides the scene's [render]."""
+    out = Path(out)
+    params = params or scene.render
+    out.mkdir(parents=True, exist_ok=True)
+    sim = simulation or HybridSimulation.build(scene, progress=progress)
+    steps = params.steps(sim.steps, sim.record.first_condensation_step)
+    _prepare_frames_dir(out, _fingerprint(scene, params))
+
+    started = time.perf_counter()
+    grid = animation_grid(sim, steps, max_voxels=params.max_voxels)
+    sim.timings_s["grid"] = time.perf_counter() - started
+    camera = params.camera(grid)
+    sun, sky, ground = params.lights()
+    settings = params.settings(threads)
+    buffers = FrameBuffers.for_simulation(sim)
+    density = np.empty(grid.shape, np.float32)
+    splat_s, render_s, rendered = 0.0, 0.0, 0
+    paths = []
+    for i, step in enumerate(steps):
+        path = frame_path(out, step)
+        paths.append(path)
+        if not path.exists():
+            t0 = time.perf_counter()
+            result = frame_density(sim, step, grid, threads, buffers, out=density)
+            t1 = time.perf_counter()
+            hdr = render(result.density, grid, camera, sun, sky, ground, params.shading, settings)
+            t2 = time.perf_counter()
+            write_png(path, tonemap(hdr, params.exposure))
+            if exr:
+                write_exr(path.with_suffix(".exr"), hdr)
+            splat_s += t1 - t0
+            render_s += t2 - t1
+            rendered += 1
+        if progress is not None:
+            progress("render", i + 1, len(steps))
+
+    started = time.perf_counter()
+    video = write_mp4(paths, out / "animation.mp4", fps=params.fps)
+    animated = write_gif(paths, out / "animation.gif", fps=min(params.fps, 12)) if gif else None
+    shown = pick_contact_frames(steps, 6, scene.paper.frames_shown)
+    sheet = contact_sheet([frame_path(out, s) for s in shown], shown, out / "contact_sheet.png",
+                          columns=6 if len(shown) > 4 else len(shown))
+    save_map_png(sim.density, out / "density_map.png", title=f"{scene.name}: density map")
+    save_counts_plot(sim, out / "counts.png")
+    sim.timings_s["video_and_pictures"] = time.perf_counter() - started
+
+    stats = run_stats(sim)
+    stats["version"] = __version__
+    stats["render"] = {
+        "frames": len(steps), "rendered_now": rendered, "resumed": len(steps) - rendered,
+        "first_step": steps[0], "last_step": steps[-1], "every_steps": params.every_steps,
+        "resolution": [params.width, params.height], "view": params.view, "shading": params.shading,
+        "grid_shape_zyx": list(grid.shape), "voxel_size_m": float(grid.voxel_size),
+        "splat_s_per_frame": splat_s / rendered if rendered else None,
+        "render_s_per_frame": render_s / rendered if rendered else None,
+    }
+    stats["timings_s"]["splat"] = splat_s
+    stats["timings_s"]["render"] = render_s
+    save_json(stats, out / "stats.json")
+    return RunOutputs(paths, steps, video, animated, sheet, stats)

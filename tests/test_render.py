@@ -1,0 +1,420 @@
+"""Fast tests of the renderer (no Mitsuba): analytic transmittance and phase functions, the sun sweep against a
+per-voxel march, exact backgrounds, monotonicity, determinism, the three views, the tone map and argument errors.
+The comparison with Mitsuba 3 is tests/test_render_mitsuba.py."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cumuliform.render import (
+    Camera, Ground, RenderSettings, Sky, Sun, henyey_greenstein, isotropic, relative_rmse, render,
+    sun_optical_depth, tonemap, tonemap_float, two_lobe_hg,
+)
+from cumuliform.render import kernels
+from cumuliform.render.renderer import _sweep
+from cumuliform.render.tonemap import aces_filmic, srgb_encode
+
+
+class Grid:
+    """A stand-in for cumuliform.volume.GridSpec: anything with origin, voxel_size (and shape) will do."""
+
+    def __init__(self, origin, voxel_size, shape):
+        self.origin = np.asarray(origin, dtype=np.float64)
+        self.voxel_size = float(voxel_size)
+        self.shape = tuple(shape)
+
+
+def blobs(shape=(24, 28, 32), centres=((0.45, 0.5, 0.5, 0.3, 1e-3), (0.6, 0.3, 0.7, 0.2, 6e-4))):
+    """Smooth blobs: (z, y, x) centre as fractions of the grid, radius as a fraction of the smallest edge, peak q_c."""
+    nz, ny, nx = shape
+    z, y, x = np.meshgrid(np.arange(nz) + 0.5, np.arange(ny) + 0.5, np.arange(nx) + 0.5, indexing="ij")
+    d = np.zeros(shape, dtype=np.float32)
+    for cz, cy, cx, r, q in centres:
+        rr = np.sqrt((z - cz * nz) ** 2 + (y - cy * ny) ** 2 + (x - cx * nx) ** 2) / (r * min(shape))
+        d += (q * np.clip(1.0 - rr**2, 0.0, None) ** 2).astype(np.float32)
+    return d
+
+
+def trilinear(a, u):
+    """NumPy trilinear sampling of a[k, j, i] at voxel-centre coordinates u (..., 3) in (x, y, z) order, clamped to
+    the edge values: the kernels' convention."""
+    out = np.zeros(u.shape[:-1])
+    idx, frac = [], []
+    for axis, n in zip((0, 1, 2), a.shape[::-1]):
+        c = np.clip(u[..., axis], 0.0, n - 1.0)
+        i0 = np.minimum(np.floor(c).astype(int), max(n - 2, 0))
+        idx.append((i0, np.minimum(i0 + 1, n - 1)))
+        frac.append(c - i0)
+    for cx in (0, 1):
+        for cy in (0, 1):
+            for cz in (0, 1):
+                w = ((frac[0] if cx else 1 - frac[0]) * (frac[1] if cy else 1 - frac[1])
+                     * (frac[2] if cz else 1 - frac[2]))
+                out += w * a[idx[2][cz], idx[1][cy], idx[0][cx]]
+    return out
+
+
+def box_lengths(camera, lo, hi):
+    """Path length of every pixel's ray inside the box [lo, hi] (NumPy slab test)."""
+    d = camera.ray_directions()
+    o = camera.position
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta = (lo - o) / d
+        tb = (hi - o) / d
+    t0 = np.max(np.minimum(ta, tb), axis=-1)
+    t1 = np.min(np.maximum(ta, tb), axis=-1)
+    return np.clip(t1 - np.maximum(t0, 0.0), 0.0, None)
+
+
+# --- analytic ----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shading", ["physical", "paper"])
+@pytest.mark.parametrize("q", [5e-5, 2e-4])
+def test_beer_lambert_through_a_uniform_slab(shading, q):
+    """A pure absorber (albedo 0) 4 voxels thick and much wider than the view, seen from below against the sky:
+    every pixel is L_sky exp(-sigma_t H / cos) to 1 %."""
+    h = 25.0
+    shape = (4, 96, 96)
+    grid = Grid((-48 * h, -48 * h, 1000.0), h, shape)
+    density = np.full(shape, q, dtype=np.float32)
+    camera = Camera((0.0, 0.0, 2.0), (0.0, 0.0, 10.0), (0.0, 1.0, 0.0), 60.0, 48, 32)
+    sky = Sky(colour=(0.2, 0.5, 1.0), strength=1.0)
+    settings = RenderSettings(albedo=0.0, min_transmittance=0.0)
+    image = render(density, grid, camera, None, sky, None, shading=shading, settings=settings)
+    cos = camera.ray_directions()[..., 2]
+    sigma = settings.extinction_per_qc * q
+    expected = np.asarray(sky.radiance)[None, None, :] * np.exp(-sigma * 4 * h / cos)[..., None]
+    assert 0.05 < float(np.exp(-sigma * 4 * h)) < 0.95  # a test that can fail either way
+    np.testing.assert_allclose(image, expected, rtol=0.01)
+
+
+def test_transmittance_of_an_oblique_box_path_is_exact():
+    """Uniform cube, rays in every direction of a side view: the march's transmittance equals exp(-sigma L) with
+    L each ray's chord (the jittered lattice is clipped exactly to the box)."""
+    h = 10.0
+    shape = (16, 16, 16)
+    lo = np.array([0.0, 0.0, 200.0])
+    hi = lo + h * 16
+    grid = Grid(lo, h, shape)
+    density = np.full(shape, 5e-4, dtype=np.float32)
+    camera = Camera((80.0, -300.0, 260.0), (80.0, 80.0, 280.0), (0.0, 0.0, 1.0), 45.0, 40, 30)
+    sky = Sky(colour=(1.0, 1.0, 1.0), strength=1.0)
+    image = render(density, grid, camera, None, sky, None,
+                   settings=RenderSettings(albedo=0.0, min_transmittance=0.0, step_voxels=0.7))
+    expected = np.exp(-0.05 * box_lengths(camera, lo, hi))
+    assert expected.min() < 0.01 and expected.max() == 1.0
+    np.testing.assert_allclose(image[..., 0], expected, rtol=1e-3, atol=1e-6)
+
+
+@pytest.mark.parametrize("g", [-0.5, 0.0, 0.3, 0.8, 0.95])
+def test_henyey_greenstein_is_normalised_with_mean_cosine_g(g):
+    mu = np.linspace(-1.0, 1.0, 400_001)
+    p = henyey_greenstein(mu, g)
+    assert np.trapezoid(2 * np.pi * p, mu) == pytest.approx(1.0, abs=1e-4)
+    assert np.trapezoid(2 * np.pi * mu * p, mu) == pytest.approx(g, abs=1e-4)
+    kernel = np.array([kernels._hg(m, g) for m in mu[::40_000]])
+    np.testing.assert_allclose(kernel, p[::40_000], rtol=1e-6)
+
+
+def test_two_lobe_blend_is_normalised_and_isotropic_is_flat():
+    mu = np.linspace(-1.0, 1.0, 400_001)
+    p = two_lobe_hg(mu, 0.8, -0.3, 0.2)
+    assert np.trapezoid(2 * np.pi * p, mu) == pytest.approx(1.0, abs=1e-4)
+    assert np.trapezoid(2 * np.pi * mu * p, mu) == pytest.approx(0.8 * 0.8 + 0.2 * -0.3, abs=1e-4)
+    assert np.trapezoid(2 * np.pi * isotropic(mu), mu) == pytest.approx(1.0, abs=1e-9)
+    np.testing.assert_allclose(henyey_greenstein(mu[::1000], 0.0), isotropic(mu[::1000]))
+
+
+# --- the sun sweep ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("direction", [(0, 0, 1), (0, 0, -1), (1, 0, 0), (0, -1, 0)])
+def test_axis_aligned_sweep_equals_the_march(direction):
+    """Along an axis the sweep's trapezoid integrates the piecewise-linear field exactly: equal to 1e-4."""
+    d = blobs()
+    direction = np.array(direction, dtype=np.float64)
+    swept = sun_optical_depth(d, Grid((0, 0, 0), 20.0, d.shape), direction)
+    marched = kernels.march_optical_depth(d, 100.0, 20.0, *direction, 0.05)
+    assert marched.max() > 3.0
+    np.testing.assert_allclose(swept, marched, atol=1e-4 * marched.max())
+
+
+SMOOTH = ((0.45, 0.5, 0.5, 0.35, 3e-4), (0.6, 0.3, 0.7, 0.25, 1.8e-4))
+"""Blobs with at most 0.6 optical depth per 20 m voxel (5 across): the sweep's interpolation is resolved."""
+THICK = ((0.45, 0.5, 0.5, 0.35, 1e-3), (0.6, 0.3, 0.7, 0.25, 6e-4))
+"""2 optical depths per voxel (18 across): shadow edges sharper than a voxel, as in coarse cloud grids."""
+
+
+@pytest.mark.parametrize("direction", [(-0.5, -0.4, 0.75), (0.3, 0.1, 0.95), (0.9, 0.3, 0.3), (-0.2, 0.85, -0.4)])
+def test_oblique_sweep_matches_the_march(direction):
+    """Oblique suns (z-, x- and y-dominant), sun transmittance of every voxel: for a resolved cloud within 0.03 in
+    the cloud and 0.003 on average over the grid; for a cloud thick per voxel, 0.05 for 99 % of the cloud's
+    voxels and 0.004 on average."""
+    direction = np.array(direction) / np.linalg.norm(direction)
+    for centres, worst, p99, mean in ((SMOOTH, 0.03, 0.02, 0.003), (THICK, 0.08, 0.05, 0.004)):
+        d = blobs(centres=centres)
+        swept = sun_optical_depth(d, Grid((0, 0, 0), 20.0, d.shape), direction)
+        marched = kernels.march_optical_depth(d, 100.0, 20.0, *direction, 0.05)
+        inside = d > 1e-6
+        diff = np.abs(np.exp(-swept) - np.exp(-marched))
+        assert marched[inside].max() > 4.0
+        assert diff[inside].max() < worst
+        assert np.percentile(diff[inside], 99) < p99
+        assert diff.mean() < mean
+
+
+def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
+    """The render kernel's optical depth toward the sun at arbitrary points (next sweep plane + segment) against
+    a fine march from the same points: transmittance within 0.03, 0.003 on average."""
+    d = blobs(centres=SMOOTH)
+    h, k = 20.0, 100.0
+    direction = np.array([-0.5, -0.4, 0.75]) / np.linalg.norm([-0.5, -0.4, 0.75])
+    tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
+    rng = np.random.default_rng(1)
+    nz, ny, nx = d.shape
+    errors = []
+    for _ in range(300):
+        uz, uy, ux = rng.uniform(0, nz - 1), rng.uniform(0, ny - 1), rng.uniform(0, nx - 1)
+        k0, k1, fz = kernels._axis(uz, nz)
+        j0, j1, fy = kernels._axis(uy, ny)
+        i0, i1, fx = kernels._axis(ux, nx)
+        sigma = k * kernels._trilinear(d, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux, sigma)
+        t0, t1 = kernels.box_interval(ux, uy, uz, direction[0], direction[1], direction[2], -0.5, -0.5, -0.5,
+                                      nx - 0.5, ny - 0.5, nz - 0.5)
+        ts = (np.arange(4000) + 0.5) * t1 / 4000
+        points = np.array([ux, uy, uz]) + ts[:, None] * direction[None, :]
+        want = k * h * float(trilinear(d, points).sum()) * t1 / 4000
+        errors.append(abs(math.exp(-got) - math.exp(-want)))
+    assert max(errors) < 0.03 and np.mean(errors) < 0.003
+
+
+# --- images --------------------------------------------------------------------------------------------------------
+
+
+def test_empty_grid_renders_exactly_the_sky_and_the_lit_ground():
+    shape = (8, 16, 16)
+    grid = Grid((0, 0, 500), 50.0, shape)
+    camera = Camera((400.0, -2000.0, 300.0), (400.0, 400.0, 250.0), (0, 0, 1), 40.0, 64, 48)
+    sun, sky, ground = Sun(), Sky(), Ground()
+    for shading in ("physical", "paper"):
+        image = render(np.zeros(shape, np.float32), grid, camera, sun, sky, ground, shading=shading)
+        dirs = camera.ray_directions()
+        down = dirs[..., 2] < 0
+        assert 0 < down.sum() < down.size
+        lit_ground = ground.albedo / np.pi * (sun.irradiance * sun.direction[2] + np.pi * sky.radiance)
+        np.testing.assert_allclose(image[~down], np.broadcast_to(sky.radiance, image[~down].shape), rtol=1e-6)
+        np.testing.assert_allclose(image[down], np.broadcast_to(lit_ground, image[down].shape), rtol=1e-5)
+    black = render(np.zeros(shape, np.float32), grid, camera, sun, None, None)
+    assert not black.any()
+
+
+def test_a_thicker_cloud_transmits_less():
+    d = blobs()
+    grid = Grid((-320.0, -280.0, 600.0), 20.0, d.shape)
+    up = Camera((0.0, 0.0, 2.0), (0.0, 0.0, 100.0), (0, 1, 0), 60.0, 48, 48)
+    sky = Sky(colour=(1, 1, 1), strength=1.0)
+    absorb = RenderSettings(albedo=0.0, min_transmittance=0.0)
+    thin = render(d, grid, up, None, sky, None, settings=absorb)
+    thick = render(3 * d, grid, up, None, sky, None, settings=absorb)
+    covered = thin[..., 0] < 0.999
+    assert covered.mean() > 0.05
+    assert (thick[covered] < thin[covered]).all()
+    assert (thick <= thin + 1e-7).all()
+
+
+def test_cloud_shadow_falls_on_the_ground_away_from_the_sun():
+    d = blobs((16, 32, 32), ((0.5, 0.5, 0.5, 0.4, 1e-3),))
+    grid = Grid((-320.0, -320.0, 1000.0), 20.0, d.shape)
+    sun = Sun(direction=(1.0, 0.0, 1.0))  # from +x, 45 degrees up: the shadow is centred 1160 m toward -x
+    camera = Camera((-600.0, 0.0, 800.0), (-600.0, 0.0, 0.0), (0, 1, 0), 90.0, 65, 65)
+    image = render(d, grid, camera, sun, Sky(), Ground())
+    empty = render(np.zeros_like(d), grid, camera, sun, Sky(), Ground())
+    shadow = camera.ray_directions()
+    t = -camera.position[2] / shadow[..., 2]
+    ground_x = camera.position[0] + t * shadow[..., 0]
+    ground_y = camera.position[1] + t * shadow[..., 1]
+    near = np.hypot(ground_x + 1160.0, ground_y) < 60.0
+    assert near.any()
+    assert (image[near] < 0.5 * empty[near]).all()
+
+
+def test_same_seed_same_bytes_other_seed_differs_and_threads_do_not_matter():
+    d = blobs()
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 64, 48, density=d)
+    args = (d, grid, camera, Sun(), Sky(), Ground())
+    a = render(*args, settings=RenderSettings(seed=3, threads=1))
+    b = render(*args, settings=RenderSettings(seed=3, threads=2))
+    c = render(*args, settings=RenderSettings(seed=4))
+    assert a.tobytes() == b.tobytes()
+    assert a.tobytes() != c.tobytes()
+    assert relative_rmse(c, a) < 0.02  # jitter only moves the step lattice
+    nojit = render(*args, settings=RenderSettings(jitter=False))
+    assert nojit.tobytes() == render(*args, settings=RenderSettings(jitter=False, seed=99)).tobytes()
+
+
+@pytest.mark.parametrize("view", ["side", "above", "below"])
+@pytest.mark.parametrize("shading", ["physical", "paper"])
+def test_standard_views_show_the_cloud(view, shading):
+    d = blobs()
+    grid = Grid((-300.0, -250.0, 800.0), 20.0, d.shape)
+    camera = Camera.view(grid, view, 80, 60, density=d)
+    image = render(d, grid, camera, Sun(), Sky(), Ground(), shading=shading)
+    empty = render(np.zeros_like(d), grid, camera, Sun(), Sky(), Ground(), shading=shading)
+    changed = np.abs(image - empty).max(axis=-1) > 0.01 * empty.max()
+    assert image.shape == (60, 80, 3) and image.dtype == np.float32
+    assert np.isfinite(image).all() and (image >= 0).all()
+    assert 0.05 < changed.mean() < 0.95
+    rows, cols = np.nonzero(changed)
+    assert 10 < rows.mean() < 50 and 13 < cols.mean() < 67  # framed near the centre
+    assert not changed[0].all() and not changed[:, 0].all()  # not cut off
+
+
+def test_views_look_where_they_should():
+    grid = Grid((0.0, 0.0, 1000.0), 10.0, (20, 30, 40))
+    side = Camera.view(grid, "side")
+    above = Camera.view(grid, "above")
+    below = Camera.view(grid, "below")
+    np.testing.assert_allclose(side.basis()[0], (0, 1, 0), atol=1e-12)
+    np.testing.assert_allclose(above.basis()[0], (0, 0, -1), atol=1e-12)
+    np.testing.assert_allclose(below.basis()[0], (0, 0, 1), atol=1e-12)
+    assert below.position[2] == pytest.approx(2.0)
+    assert above.position[2] > 1200.0 and side.position[1] < 0.0
+    # pixel convention: the top-left pixel looks up and left
+    d = side.ray_directions()
+    assert d[0, 0, 2] > 0 and d[0, 0, 0] < 0 and d[-1, -1, 2] < 0 and d[-1, -1, 0] > 0
+
+
+def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
+    """Rebuild a few rays' slices in NumPy (the same midpoints, sun depths and colours) and blend them back to
+    front with the "over" operator: the kernel's front-to-back sum is the same image."""
+    d = blobs() + np.float32(1e-6)  # no empty brick: the kernel's skipping would move the slice boundaries
+    h, k = 20.0, 100.0
+    grid = Grid((0, 0, 600), h, d.shape)
+    camera = Camera.view(grid, "side", 9, 7)
+    sun = Sun(direction=(-0.3, -0.5, 0.8))
+    sky = Sky()
+    settings = RenderSettings(min_transmittance=0.0)
+    image = render(d, grid, camera, sun, sky, None, shading="paper", settings=settings)
+    tau_p, perm, iperm, sp = _sweep(d, k, h, sun.direction)
+    nz, ny, nx = d.shape
+    lo = grid.origin
+    hi = lo + h * np.array([nx, ny, nz])
+    dirs = camera.ray_directions()
+    j_amb = 0.5 * (sky.radiance + sky.radiance)  # unoccluded sky above, and below (no ground)
+    checked = 0
+    for row in range(camera.height):
+        for col in range(camera.width):
+            ray = dirs[row, col]
+            t0, t1 = kernels.box_interval(*camera.position, *ray, *lo, *hi)
+            if t1 <= max(t0, 0.0):
+                continue
+            t = max(t0, 0.0) + (np.arange(int(np.ceil((t1 - max(t0, 0.0)) / h))) + 0.5) * h
+            ends = np.minimum(t + 0.5 * h, t1)
+            starts = t - 0.5 * h
+            mids = 0.5 * (starts + ends)
+            colours, alphas = [], []
+            for tm, dt in zip(mids, ends - starts):
+                u = (camera.position + tm * ray - lo) / h - 0.5
+                sigma = k * float(trilinear(d, u))
+                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, u[2], u[1], u[0], sigma)
+                j = sun.irradiance * np.exp(-tau) / (4 * np.pi) + j_amb
+                colours.append(settings.albedo * j)
+                alphas.append(1.0 - np.exp(-sigma * dt))
+            out = sky.radiance.copy()  # the background behind the last slice
+            for c, a in zip(colours[::-1], alphas[::-1]):
+                out = a * c + (1.0 - a) * out
+            np.testing.assert_allclose(image[row, col], out, rtol=2e-4, atol=1e-7)
+            checked += 1
+    assert checked > 20
+
+
+# --- tone map -------------------------------------------------------------------------------------------------------
+
+
+def test_tonemap_is_monotonic_with_srgb_endpoints():
+    ramp = np.concatenate([[0.0], np.geomspace(1e-6, 100.0, 2000)])
+    values = tonemap_float(ramp)
+    assert values[0] == 0.0 and (np.diff(values) >= 0).all() and values[-1] == 1.0
+    assert (np.diff(tonemap_float(ramp[ramp < 7.0])) > 0).all()
+    u8 = tonemap(np.stack([ramp] * 3, axis=-1))
+    assert u8.dtype == np.uint8 and u8[0].tolist() == [0, 0, 0] and u8[-1].tolist() == [255, 255, 255]
+    assert (np.diff(u8[:, 0].astype(int)) >= 0).all()
+    assert srgb_encode(np.array(1.0)) == pytest.approx(1.0)
+    assert srgb_encode(np.array(0.0031308)) == pytest.approx(12.92 * 0.0031308)
+    assert srgb_encode(np.array(0.5)) == pytest.approx(0.7353569, abs=1e-6)
+    assert aces_filmic(np.array(1.0)) == pytest.approx(2.54 / 3.16)
+    assert tonemap_float(np.array(0.5), exposure=2.0) == tonemap_float(np.array(1.0))
+    assert tonemap_float(np.array([-1.0, np.nan, np.inf])).tolist() == [0.0, 0.0, 1.0]
+
+
+# --- errors ---------------------------------------------------------------------------------------------------------
+
+
+def _good():
+    d = blobs((8, 8, 8))
+    grid = Grid((0, 0, 100), 10.0, d.shape)
+    return d, grid, Camera.view(grid, "side", 8, 8)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda d, g, c: (d[0], g, c), "density must be a 3-D array"),
+        (lambda d, g, c: (d.tolist(), g, c), "density must be a numpy array"),
+        (lambda d, g, c: (-d, g, c), "density must be non-negative"),
+        (lambda d, g, c: (np.where(d > 0, np.nan, d), g, c), "density must be finite"),
+        (lambda d, g, c: (np.zeros((0, 8, 8), np.float32), g, c), "density must have at least one voxel"),
+        (lambda d, g, c: (d, Grid((0, 0, 100), 10.0, (8, 8, 9)), c), "grid shape"),
+        (lambda d, g, c: (d, Grid((0, 0, 100), 0.0, d.shape), c), "voxel_size"),
+        (lambda d, g, c: (d, Grid((0, 0), 10.0, d.shape), c), "grid origin"),
+        (lambda d, g, c: (d, "grid", c), "grid must have origin and voxel_size"),
+        (lambda d, g, c: (d, g, "camera"), "camera must be"),
+    ],
+)
+def test_bad_inputs_raise_value_errors_naming_the_argument(change, match):
+    d, g, c = change(*_good())
+    with pytest.raises(ValueError, match=match):
+        render(d, g, c, Sun())
+
+
+def test_bad_settings_lights_and_cameras_raise_value_errors():
+    d, g, c = _good()
+    with pytest.raises(ValueError, match="camera width"):
+        Camera((0, -100, 0), (0, 0, 0), (0, 0, 1), 40.0, 0, 8)
+    with pytest.raises(ValueError, match="camera height"):
+        Camera.view(g, "above", 8, 0)
+    with pytest.raises(ValueError, match="camera up"):
+        Camera((0, 0, 100), (0, 0, 0), (0, 0, 1))
+    with pytest.raises(ValueError, match="view must be one of"):
+        Camera.view(g, "front")
+    with pytest.raises(ValueError, match="settings.albedo"):
+        RenderSettings(albedo=1.5)
+    with pytest.raises(ValueError, match="settings.octaves"):
+        RenderSettings(octaves=0)
+    with pytest.raises(ValueError, match="settings.seed"):
+        RenderSettings(seed=-1)
+    with pytest.raises(ValueError, match="sun direction"):
+        Sun(direction=(0, 0, 0))
+    with pytest.raises(ValueError, match="ground albedo"):
+        Ground(albedo=(0.5, 1.2, 0.1))
+    with pytest.raises(ValueError, match="sky strength"):
+        Sky(strength=-1.0)
+    with pytest.raises(ValueError, match="shading must be one of"):
+        render(d, g, c, Sun(), shading="fancy")
+    with pytest.raises(ValueError, match="sun must be"):
+        render(d, g, c, Sky())
+    with pytest.raises(ValueError, match="exposure"):
+        tonemap(np.zeros(3), exposure=-1.0)
+
+
+def test_plain_origin_voxel_size_pair_is_accepted():
+    d, g, c = _good()
+    a = render(d, g, c, Sun(), Sky(), Ground())
+    b = render(d, (g.origin, g.voxel_size), c, Sun(), Sky(), Ground())
+    assert a.tobytes() == b.tobytes()
