@@ -171,15 +171,20 @@ def _render_overrides(args: argparse.Namespace, params):
 
 
 def _run_command(args: argparse.Namespace) -> None:
-    from cumuliform.run import run_scene
+    from cumuliform.run import check_exports, run_scene
 
     try:
         scene = load_scene(args.scene)
     except SceneError as error:
         raise CommandError(str(error)) from None
     params = _render_overrides(args, scene.render)
+    try:
+        exports = check_exports([k.strip() for k in args.export.split(",") if k.strip()] if args.export else [])
+    except ValueError as error:
+        raise CommandError(f"--export: {error}") from None
     with _PhaseBars(args.quiet) as progress:
-        outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, progress=progress)
+        outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, exports=exports,
+                            half_vdb=args.half, overwrite=args.overwrite, progress=progress)
     if not args.quiet:
         stats = outputs.stats
         r = stats["render"]
@@ -250,6 +255,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--view", choices=("side", "above", "below"), help="camera view")
     run.add_argument("--shading", choices=("physical", "paper"), help="shading model")
     run.add_argument("--exr", action="store_true", help="also write float OpenEXR frames")
+    run.add_argument("--export", metavar="KINDS",
+                     help="comma list of vdb (OpenVDB density per frame), ply, npz (particle caches per frame), "
+                          "usd (one time-sampled USD points file), e.g. --export vdb,ply")
+    run.add_argument("--half", action="store_true", help="store OpenVDB grids as half floats")
+    run.add_argument("--overwrite", action="store_true", help="redo frames and exports already on disk")
     run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
     run.add_argument("--quiet", action="store_true", help="no progress bars or summary")
     run.set_defaults(handler=_run_command)

@@ -21,6 +21,8 @@ import numpy as np
 from cumuliform import __version__
 from cumuliform.atomic import save_json
 from cumuliform.export import contact_sheet, pick_contact_frames, write_exr, write_gif, write_mp4, write_png
+from cumuliform.export.particles import particle_attributes, write_npz, write_ply, write_usd_points
+from cumuliform.export.vdb import write_vdb
 from cumuliform.hybrid import HybridSimulation
 from cumuliform.noise import save_map_png
 from cumuliform.render import render, tonemap
@@ -46,8 +48,27 @@ class RunOutputs:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
+EXPORTS = ("vdb", "ply", "npz", "usd")
+"""--export choices: OpenVDB density per frame, PLY and npz particle caches per frame, one time-sampled USD."""
+
+
 def frame_path(out: Path, step: int) -> Path:
     return out / "frames" / f"frame_{step:05d}.png"
+
+
+def export_path(out: Path, kind: str, step: int | None = None) -> Path:
+    """exports/density_00430.vdb, exports/particles_00430.ply|npz, exports/particles.usdc (all frames)."""
+    if kind == "usd":
+        return out / "exports" / "particles.usdc"
+    name = "density" if kind == "vdb" else "particles"
+    return out / "exports" / f"{name}_{step:05d}.{kind}"
+
+
+def check_exports(kinds: list[str]) -> list[str]:
+    unknown = [k for k in kinds if k not in EXPORTS]
+    if unknown:
+        raise ValueError(f"unknown export {unknown[0]!r}: expected a comma list of {', '.join(EXPORTS)}")
+    return list(dict.fromkeys(kinds))
 
 
 def _fingerprint(scene: Scene, params: RenderParams) -> str:
@@ -67,12 +88,18 @@ def _prepare_frames_dir(out: Path, fingerprint: str) -> None:
 
 
 def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = None, exr: bool = False,
-              gif: bool = True, threads: int | None = None, progress: Progress | None = None,
+              gif: bool = True, exports: tuple[str, ...] | list[str] = (), half_vdb: bool = False,
+              overwrite: bool = False, threads: int | None = None, progress: Progress | None = None,
               simulation: HybridSimulation | None = None) -> RunOutputs:
     """Simulate ``scene`` and render its animation into ``out`` (frames/, animation.mp4, animation.gif,
-    contact_sheet.png, stats.json, density_map.png, counts.png). ``params`` overrides the scene's [render]."""
+    contact_sheet.png, stats.json, density_map.png, counts.png, and exports/ for ``exports``).
+
+    ``params`` overrides the scene's [render]. Files already complete on disk (every write is atomic) are kept
+    unless ``overwrite``; so a killed run resumes where it stopped.
+    """
     out = Path(out)
     params = params or scene.render
+    exports = check_exports(list(exports))
     out.mkdir(parents=True, exist_ok=True)
     sim = simulation or HybridSimulation.build(scene, progress=progress)
     steps = params.steps(sim.steps, sim.record.first_condensation_step)
@@ -86,25 +113,47 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     settings = params.settings(threads)
     buffers = FrameBuffers.for_simulation(sim)
     density = np.empty(grid.shape, np.float32)
-    splat_s, render_s, rendered = 0.0, 0.0, 0
+    splat_s, render_s, export_s, rendered = 0.0, 0.0, 0.0, 0
+    per_frame_exports = [k for k in exports if k != "usd"]
+    usd_frames: list[tuple[float, dict[str, np.ndarray]]] = []
     paths = []
     for i, step in enumerate(steps):
         path = frame_path(out, step)
         paths.append(path)
-        if not path.exists():
+        wanted = {k: export_path(out, k, step) for k in per_frame_exports}
+        wanted = {k: p for k, p in wanted.items() if overwrite or not p.exists()}
+        need_picture = overwrite or not path.exists()
+        if need_picture or "vdb" in wanted:
             t0 = time.perf_counter()
             result = frame_density(sim, step, grid, threads, buffers, out=density)
+            splat_s += time.perf_counter() - t0
+        if need_picture:
             t1 = time.perf_counter()
-            hdr = render(result.density, grid, camera, sun, sky, ground, params.shading, settings)
-            t2 = time.perf_counter()
+            hdr = render(density, grid, camera, sun, sky, ground, params.shading, settings)
+            render_s += time.perf_counter() - t1
             write_png(path, tonemap(hdr, params.exposure))
             if exr:
                 write_exr(path.with_suffix(".exr"), hdr)
-            splat_s += t1 - t0
-            render_s += t2 - t1
             rendered += 1
+        t2 = time.perf_counter()
+        if "vdb" in wanted:
+            write_vdb(wanted["vdb"], {"density": density}, transform=grid, half=half_vdb,
+                      metadata={"scene": scene.name, "step": int(step)})
+        if "ply" in wanted or "npz" in wanted or "usd" in exports:
+            frame = sim.cloud_particles(step, out=buffers.positions)
+            attributes = particle_attributes(sim, frame, sim.mapper.cloud_water(frame, out=buffers.water))
+            if "ply" in wanted:
+                write_ply(wanted["ply"], attributes, comments=(f"cumuliform scene {scene.name}, step {step}",))
+            if "npz" in wanted:
+                write_npz(wanted["npz"], attributes)
+            if "usd" in exports:
+                usd_frames.append((float(step), {k: np.array(v) for k, v in attributes.items()}))
+        export_s += time.perf_counter() - t2
         if progress is not None:
             progress("render", i + 1, len(steps))
+    if usd_frames and (overwrite or not export_path(out, "usd").exists()):
+        write_usd_points(export_path(out, "usd"), usd_frames, fps=params.fps)
+    del usd_frames
 
     started = time.perf_counter()
     video = write_mp4(paths, out / "animation.mp4", fps=params.fps)
@@ -128,5 +177,13 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     }
     stats["timings_s"]["splat"] = splat_s
     stats["timings_s"]["render"] = render_s
+    stats["timings_s"]["exports"] = export_s
+    stats["exports"] = {kind: _export_bytes(out, kind) for kind in exports}
     save_json(stats, out / "stats.json")
     return RunOutputs(paths, steps, video, animated, sheet, stats)
+
+
+def _export_bytes(out: Path, kind: str) -> dict[str, Any]:
+    files = [export_path(out, "usd")] if kind == "usd" else sorted((out / "exports").glob(f"*.{kind}"))
+    sizes = [f.stat().st_size for f in files if f.exists()]
+    return {"files": len(sizes), "bytes": int(sum(sizes)), "bytes_per_file": int(sum(sizes) / max(len(sizes), 1))}

@@ -50,7 +50,7 @@ def synthetic_cumulus_field(shape: tuple[int, int, int] = (128, 256, 256), voxel
     z = (np.arange(nz, dtype=np.float32) + 0.5) * h
     y = (np.arange(ny, dtype=np.float32) + 0.5) * h
     x = (np.arange(nx, dtype=np.float32) + 0.5) * h
-    shape_field = np.zeros(shape, dtype=np.float32)
+    shape_field = np.full(shape, -1.0, dtype=np.float32)  # 1 - (r / R)^2 of the nearest sphere; < 0 outside
     base = np.full(shape[1:], np.inf, dtype=np.float32)
     for _ in range(clouds):
         cx, cy = rng.uniform(0.1, 0.9) * nx * h, rng.uniform(0.1, 0.9) * ny * h

@@ -33,7 +33,7 @@ VIEWS = ("side", "above", "below")
 EYE_HEIGHT = 2.0
 """Height (m) of the ``"below"`` camera: a person on the ground looking up (paper Figure 9)."""
 
-MAX_BELOW_FOV = 150.0
+MAX_BELOW_FOV = 120.0
 """Largest vertical field of view (degrees) ``Camera.view("below")`` chooses for a wide, low cloud field."""
 
 
@@ -133,7 +133,7 @@ class Camera:
                  ``"below"``: on the ground (z = 2 m) under the cloud's centre looking straight up, as in paper
                  Figure 9 (+y at the top of the image, so x runs right to left, as seen from below).
         fov_deg: vertical field of view; default 40 for side and above; for below, the angle that takes in the
-                 cloud base (at most 150).
+                 cloud base (at most 120).
         density: if given (the (nz, ny, nx) grid), frame the box of its non-zero voxels rather than the whole grid.
         margin:  >= 1; the framed box is this much larger than the tightest fit.
         """

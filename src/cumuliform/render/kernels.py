@@ -400,7 +400,7 @@ def _hg(c, g):
 def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick, origin, h,
                   cam_pos, forward, right, true_up, tan_half, width, height,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
-                  albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, amb_k, use_ambient,
+                  albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
                   step, jitter, seed, min_transmittance, out):
     """Ray-march every pixel; writes linear RGB radiance into ``out`` (height, width, 3) float32.
 
@@ -508,9 +508,16 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                     sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
                     if sigma > 0.0:
                         ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
-                        sun = 0.0
-                        for o in range(n_oct):
-                            sun += phase[o] * math.exp(-oct_b[o] * ts)
+                        if halving:  # b = 1/2: exp(-b^o tau) = exp(-b^(o+1) tau)^2, one exp for all octaves
+                            e = math.exp(-oct_b[n_oct - 1] * ts)
+                            sun = phase[n_oct - 1] * e
+                            for o in range(n_oct - 2, -1, -1):
+                                e = e * e
+                                sun += phase[o] * e
+                        else:
+                            sun = 0.0
+                            for o in range(n_oct):
+                                sun += phase[o] * math.exp(-oct_b[o] * ts)
                         jr = sun * sun_irr[0]
                         jg = sun * sun_irr[1]
                         jb = sun * sun_irr[2]

@@ -71,8 +71,10 @@ class RenderSettings:
     """Weight w of the back lobe: p = (1 - w) HG(g_forward) + w HG(g_back); in [0, 1]."""
     multiple_scattering: bool = True
     """Approximate multiple scattering by octaves; False: single scattering only (``octaves`` ignored)."""
-    octaves: int = 4
-    """N of the octave sum (1..16); 1 is single scattering."""
+    octaves: int = 8
+    """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
+    tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
+    optical depths of about 100."""
     octave_scattering: float = 0.5
     """a: octave o scatters a^o sigma_s (0 < a <= 1)."""
     octave_extinction: float = 0.5
@@ -298,7 +300,7 @@ def render(
             camera.position.astype(np.float64), forward, right, true_up,
             math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height,
             sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
-            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, amb_k, use_ambient,
+            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k, use_ambient,
             step, jitter, settings.seed, settings.min_transmittance, out,
         )
     return out

@@ -1,0 +1,72 @@
+"""The main job end to end: simulate, render, video, contact sheet, exports, resume."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from cumuliform.cli import main
+from cumuliform.export.particles import read_ply
+from cumuliform.export.vdb import read_vdb
+
+FAST = ["--resolution", "96x64", "--every", "40", "--quiet"]
+
+
+@pytest.fixture
+def fig6_run(tmp_path, cached_default_primitive):
+    out = tmp_path / "run"
+    assert main(["run", "fig6", "--out", str(out), "--export", "vdb,ply", *FAST]) == 0
+    return out
+
+
+def test_run_writes_frames_video_sheet_stats_and_exports(fig6_run):
+    out = fig6_run
+    stats = json.loads((out / "stats.json").read_text())
+    steps = list(range(333, 492, 40)) + [491]
+    assert stats["render"]["frames"] == len(steps) and stats["render"]["rendered_now"] == len(steps)
+    for step in steps:
+        frame = np.asarray(Image.open(out / "frames" / f"frame_{step:05d}.png"))
+        assert frame.shape == (64, 96, 3)
+    last = np.asarray(Image.open(out / "frames" / "frame_00491.png"), np.float64)
+    first = np.asarray(Image.open(out / "frames" / "frame_00333.png"), np.float64)
+    assert np.abs(last - first).mean() > 1.0  # a cloud appeared
+    assert (out / "animation.mp4").read_bytes()[4:8] == b"ftyp"
+    assert (out / "animation.gif").stat().st_size > 0
+    sheet = Image.open(out / "contact_sheet.png")
+    assert sheet.width > 4 * sheet.height
+    assert {"render", "splat", "exports"} <= set(stats["timings_s"])
+    assert stats["render"]["render_s_per_frame"] > 0
+    # exports: one OpenVDB density and one PLY particle cache per frame, matching the simulation
+    grids, _ = read_vdb(out / "exports" / "density_00491.vdb")
+    assert "density" in grids and grids["density"].dense().max() > 0
+    particles = read_ply(out / "exports" / "particles_00491.ply")
+    assert len(particles["position"]) == stats["cloud_particles"]
+    assert stats["exports"]["vdb"]["files"] == len(steps)
+
+
+def test_rerun_keeps_finished_frames_and_a_changed_scene_renders_again(fig6_run):
+    out = fig6_run
+    before = (out / "frames" / "frame_00491.png").stat().st_mtime_ns
+    assert main(["run", "fig6", "--out", str(out), "--export", "vdb,ply", *FAST]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["render"]["rendered_now"] == 0 and stats["render"]["resumed"] == stats["render"]["frames"]
+    assert (out / "frames" / "frame_00491.png").stat().st_mtime_ns == before
+    # another view is another animation: the old frames are not reused
+    assert main(["run", "fig6", "--out", str(out), "--view", "above", *FAST]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["render"]["rendered_now"] == stats["render"]["frames"]
+
+
+def test_a_single_frame_and_bad_options(tmp_path, cached_default_primitive):
+    out = tmp_path / "one"
+    assert main(["run", "fig6", "--out", str(out), "--frames", "450", *FAST]) == 0
+    assert sorted(p.name for p in (out / "frames").glob("*.png")) == ["frame_00450.png"]
+    for bad, message in ((["--resolution", "big"], "--resolution"), (["--export", "vdb,obj"], "unknown export"),
+                         (["--frames", "a:b"], "--frames")):
+        run = subprocess.run([sys.executable, "-m", "cumuliform.cli", "run", "fig6", "--out", str(tmp_path / "x"),
+                              *bad], capture_output=True, text=True)
+        assert run.returncode == 2
+        assert len(run.stderr.strip().splitlines()) == 1 and message in run.stderr
