@@ -71,7 +71,8 @@ def test_grid_geometry_and_axis_order():
     np.testing.assert_array_equal(GRID.voxel_centres("x"), -3.0 + 2.0 * (np.arange(7) + 0.5))
     np.testing.assert_array_equal(GRID.voxel_centres(2), GRID.voxel_centres("z"))
     assert GRID.voxel_centres("z").size == 5 and GRID.voxel_volume == 8.0 and GRID.n_voxels == 210
-    assert GRID == GridSpec(np.array([-3, 2, 1]), 2, (5, 6, 7)) and hash(GRID) == hash(GridSpec((-3, 2, 1), 2, (5, 6, 7)))
+    same = GridSpec(np.array([-3, 2, 1]), 2, (5, 6, 7))
+    assert GRID == same and hash(GRID) == hash(same)
     assert GRID != GridSpec((-3, 2, 1.5), 2, (5, 6, 7))
     with pytest.raises(ValueError):
         GRID.origin[0] = 1.0  # frozen
@@ -284,3 +285,22 @@ def test_particle_weights_of_a_frame_are_water_times_r_cubed_times_the_spacing_c
     radius = np.repeat(sim.genealogy.size[frame.copies].astype(np.float64), np.diff(frame.offsets))
     spacing = sim.primitive.params["spacing_m"]
     np.testing.assert_allclose(particle_weights(sim, frame), water * radius ** 3 * spacing ** 3, rtol=1e-6)
+
+
+def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(default_primitive_set):
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.scene import load_scene
+    from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density, mapped_particle_spacing
+
+    sim = HybridSimulation.build(load_scene("fig6"), primitive=default_primitive_set)
+    grid = animation_grid(sim, [420, sim.steps])
+    spacing = mapped_particle_spacing(sim)
+    assert grid.voxel_size >= spacing * (1 - 1e-6)
+    assert 10.0 < spacing < 80.0
+    ceiling = cloud_water_ceiling(sim)
+    assert ceiling == pytest.approx(float(np.nanmax(default_primitive_set.cloud_water[-1])))
+    free = frame_density(sim, sim.steps, grid).density
+    clipped = frame_density(sim, sim.steps, grid, ceiling=ceiling).density
+    assert free.max() > ceiling  # overlapping copies add up ...
+    assert clipped.max() == pytest.approx(ceiling, rel=1e-6)  # ... up to the ceiling
+    np.testing.assert_array_equal(clipped[free <= ceiling], free[free <= ceiling])

@@ -29,12 +29,12 @@ from cumuliform.render import render, tonemap
 from cumuliform.render.params import RenderParams
 from cumuliform.report import run_stats, save_counts_plot
 from cumuliform.scene import Scene
-from cumuliform.volume import FrameBuffers, animation_grid, frame_density
+from cumuliform.volume import FrameBuffers, animation_grid, cloud_water_ceiling, frame_density
 
 Progress = Callable[[str, int, int], None]
 """progress(phase, done, total) for "primitive", "genealogy" and "render"."""
 
-FRAME_FORMAT_VERSION = 1
+FRAME_FORMAT_VERSION = 3
 """Bumped when a change to simulation or rendering changes the pictures, so old frames are not reused."""
 
 
@@ -113,6 +113,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     settings = params.settings(threads)
     buffers = FrameBuffers.for_simulation(sim)
     density = np.empty(grid.shape, np.float32)
+    ceiling = cloud_water_ceiling(sim)
     splat_s, render_s, export_s, rendered = 0.0, 0.0, 0.0, 0
     per_frame_exports = [k for k in exports if k != "usd"]
     usd_frames: list[tuple[float, dict[str, np.ndarray]]] = []
@@ -125,7 +126,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
         need_picture = overwrite or not path.exists()
         if need_picture or "vdb" in wanted:
             t0 = time.perf_counter()
-            result = frame_density(sim, step, grid, threads, buffers, out=density)
+            frame_density(sim, step, grid, threads, buffers, out=density, ceiling=ceiling)
             splat_s += time.perf_counter() - t0
         if need_picture:
             t1 = time.perf_counter()

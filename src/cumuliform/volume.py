@@ -484,17 +484,22 @@ def _frame_weights(sim: HybridSimulation, step: int,
 
 
 def frame_density(sim: HybridSimulation, step: int, grid: GridSpec, threads: int | None = None,
-                  buffers: FrameBuffers | None = None, out: np.ndarray | None = None) -> SplatResult:
+                  buffers: FrameBuffers | None = None, out: np.ndarray | None = None,
+                  ceiling: float | None = None) -> SplatResult:
     """The cloud-water mixing ratio (kg/kg, voxel averages) of ``step`` on ``grid``, with the weight lost outside it.
 
     ``result.density`` is float32 (nz, ny, nx); ``result.deposited + result.lost`` is the step's total weight
     (kg/kg m^3, see ``particle_weights``). ``buffers``: reuse a ``FrameBuffers`` across steps. ``out``: a float32
-    grid to overwrite instead of a new one.
+    grid to overwrite instead of a new one. ``ceiling``: clip the density there (``cloud_water_ceiling``); the
+    deposited and lost totals are those of the splat, before clipping.
     """
     threads = numba.get_num_threads() if threads is None else int(threads)
     frame, weights = _frame_weights(sim, step, buffers)
     workspace = None if buffers is None else buffers.workspace_for(threads, grid.n_voxels)
-    return splat_with_loss(frame.positions, weights, grid, threads, out, workspace)
+    result = splat_with_loss(frame.positions, weights, grid, threads, out, workspace)
+    if ceiling is not None:
+        np.minimum(result.density, np.float32(ceiling), out=result.density)
+    return result
 
 
 def sample_steps(steps: Sequence[int], samples: int = ANIMATION_SAMPLES) -> list[int]:
@@ -538,8 +543,28 @@ def animation_grid(sim: HybridSimulation, steps: Sequence[int] | None = None,
         lo, hi = _fallback_box(sim)
     lo[2] = min(lo[2], 0.0)
     pad = ANIMATION_PAD * float((hi - lo).max())
-    return GridSpec.from_bounds(lo - pad * np.array([1, 1, 0]), hi + pad, max_voxels=max_voxels,
-                                margin_voxels=margin_voxels)
+    lo, hi = lo - pad * np.array([1, 1, 0]), hi + pad
+    grid = GridSpec.from_bounds(lo, hi, max_voxels=max_voxels, margin_voxels=margin_voxels)
+    finest = mapped_particle_spacing(sim)
+    if grid.voxel_size < finest:
+        # Voxels finer than the mapped particles' spacing turn each particle into a spike (a speckled cloud):
+        # the particles carry no detail below their spacing, so the grid need not either.
+        grid = GridSpec.from_bounds(lo, hi, voxel_size=finest, max_voxels=max_voxels, margin_voxels=margin_voxels)
+    return grid
+
+
+def mapped_particle_spacing(sim: HybridSimulation) -> float:
+    """The typical distance between neighbouring cloud particles: the primitive's spacing times the median copy
+    size R (copies scale the primitive by R)."""
+    sizes = sim.genealogy.size
+    return _spacing_m(sim) * (float(np.median(sizes)) if sizes.size else 1.0)
+
+
+def cloud_water_ceiling(sim: HybridSimulation) -> float:
+    """The most cloud water (kg/kg) a voxel may hold: the primitive's largest. Overlapping copies add their water,
+    and where many overlap the sum would reach tens of g/kg, more condensate than any parcel's ascent makes."""
+    water = sim.primitive.cloud_water
+    return float(np.nanmax(water[-1])) if water.size else 0.0
 
 
 def _fallback_box(sim: HybridSimulation) -> tuple[np.ndarray, np.ndarray]:

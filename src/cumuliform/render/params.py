@@ -39,7 +39,7 @@ class RenderParams:
     shading: Literal["physical", "paper"] = "physical"
     """"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the paper's
     emission-absorption with primary scattering (docs/rendering.md)."""
-    exposure: float = 1.0
+    exposure: float = 2.0
     """Exposure multiplier before the tone map."""
     sun_elevation_deg: float = 40.0
     """Sun height above the horizon (degrees)."""
@@ -47,8 +47,8 @@ class RenderParams:
     """Sun direction (degrees clockwise from +y, north; 90 = +x, east)."""
     sun_strength: float = math.pi
     """Sun irradiance scale (pi: a white surface facing the sun has radiance about 1)."""
-    sky_strength: float = 0.15
-    """Sky radiance scale (pale blue)."""
+    sky_strength: float = 0.3
+    """Sky radiance scale (pale blue; 0.3 gives a bright afternoon sky at the default exposure)."""
     ground: bool = True
     """Draw a ground plane (z = 0) with the clouds' shadows."""
     octaves: int = 4
