@@ -339,9 +339,9 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
 
 def test_tonemap_is_monotonic_with_srgb_endpoints():
     ramp = np.concatenate([[0.0], np.geomspace(1e-6, 100.0, 2000)])
-    values = tonemap_float(ramp)
+    values = tonemap_float(ramp, exposure=1.0)
     assert values[0] == 0.0 and (np.diff(values) >= 0).all() and values[-1] == 1.0
-    assert (np.diff(tonemap_float(ramp[ramp < 7.0])) > 0).all()
+    assert (np.diff(tonemap_float(ramp[ramp < 7.0], exposure=1.0)) > 0).all()
     u8 = tonemap(np.stack([ramp] * 3, axis=-1))
     assert u8.dtype == np.uint8 and u8[0].tolist() == [0, 0, 0] and u8[-1].tolist() == [255, 255, 255]
     assert (np.diff(u8[:, 0].astype(int)) >= 0).all()
@@ -349,7 +349,7 @@ def test_tonemap_is_monotonic_with_srgb_endpoints():
     assert srgb_encode(np.array(0.0031308)) == pytest.approx(12.92 * 0.0031308)
     assert srgb_encode(np.array(0.5)) == pytest.approx(0.7353569, abs=1e-6)
     assert aces_filmic(np.array(1.0)) == pytest.approx(2.54 / 3.16)
-    assert tonemap_float(np.array(0.5), exposure=2.0) == tonemap_float(np.array(1.0))
+    assert tonemap_float(np.array(0.5), exposure=2.0) == tonemap_float(np.array(1.0), exposure=1.0)
     assert tonemap_float(np.array([-1.0, np.nan, np.inf])).tolist() == [0.0, 0.0, 1.0]
 
 
@@ -397,6 +397,8 @@ def test_bad_settings_lights_and_cameras_raise_value_errors():
         RenderSettings(albedo=1.5)
     with pytest.raises(ValueError, match="settings.octaves"):
         RenderSettings(octaves=0)
+    with pytest.raises(ValueError, match="settings.supersample"):
+        RenderSettings(supersample=0)
     with pytest.raises(ValueError, match="settings.seed"):
         RenderSettings(seed=-1)
     with pytest.raises(ValueError, match="sun direction"):
@@ -418,3 +420,35 @@ def test_plain_origin_voxel_size_pair_is_accepted():
     a = render(d, g, c, Sun(), Sky(), Ground())
     b = render(d, (g.origin, g.voxel_size), c, Sun(), Sky(), Ground())
     assert a.tobytes() == b.tobytes()
+
+
+def test_supersampling_averages_sub_pixel_rays():
+    """A 2 x 2 supersampled image is the 2 x 2 block mean of the image at twice the size without supersampling."""
+    d = blobs()
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 20, 16, density=d)
+    settings = RenderSettings(jitter=False)
+    fine = render(d, grid, camera.with_size(40, 32), Sun(), Sky(), Ground(), settings=settings)
+    coarse = render(d, grid, camera, Sun(), Sky(), Ground(), settings=settings.replace(supersample=2))
+    np.testing.assert_allclose(coarse, fine.reshape(16, 2, 20, 2, 3).mean(axis=(1, 3)), rtol=1e-5, atol=1e-7)
+
+
+def test_accepts_the_volume_gridspec():
+    volume = pytest.importorskip("cumuliform.volume")
+    d = blobs()
+    spec = volume.GridSpec(origin=(0.0, 0.0, 600.0), voxel_size=20.0, shape=d.shape)
+    camera = Camera.view(spec, "above", 16, 12, density=d)
+    a = render(d, spec, camera, Sun(), Sky(), Ground())
+    b = render(d, Grid((0.0, 0.0, 600.0), 20.0, d.shape), camera, Sun(), Sky(), Ground())
+    assert a.tobytes() == b.tobytes()
+    with pytest.raises(ValueError, match="grid shape"):
+        render(d[:-1], spec, camera, Sun())
+
+
+def test_columns_equal_the_vertical_sweep():
+    d = blobs()
+    up, col = kernels.column_optical_depth(d, 100.0, 20.0)
+    swept = kernels.sweep_optical_depth(d, 100.0, 20.0, 1.0, 0.0, 0.0)
+    np.testing.assert_allclose(up, swept, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(col, swept[0] + 0.5 * 20.0 * 100.0 * d[0], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(col, 100.0 * 20.0 * d.sum(axis=0), rtol=1e-5, atol=1e-5)  # trapezoids + half ends

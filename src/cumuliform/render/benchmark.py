@@ -111,8 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     k = settings.extinction_per_qc
     render(density, grid, Camera.view(grid, "side", 64, 36, density=density), sun, sky, ground)  # compile
     result["sweep_sun_s"] = round(_best(lambda: _sweep(density, k, grid.voxel_size, sun.direction), args.repeat), 4)
-    result["sweep_up_s"] = round(
-        _best(lambda: kernels.sweep_optical_depth(density, k, grid.voxel_size, 1.0, 0.0, 0.0), args.repeat), 4)
+    result["columns_s"] = round(
+        _best(lambda: kernels.column_optical_depth(density, k, grid.voxel_size), args.repeat), 4)
     result["occupancy_s"] = round(_best(lambda: kernels.occupancy(density, kernels.BRICK), args.repeat), 4)
     renders: dict[str, float] = {}
     for view in ("side", "above", "below"):

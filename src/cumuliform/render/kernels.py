@@ -10,15 +10,19 @@ Kernels:
 * ``sweep_optical_depth``: optical depth from every voxel centre toward a direction, to the grid's boundary, by
   one sweep plane by plane away from that direction (the planes are those of the array's axis 0: callers permute
   the grid so that axis 0 is the direction's dominant axis). Each voxel's ray is followed back to the previous
-  plane, whose optical depth and extinction are interpolated bilinearly there; the segment in between is
-  integrated with the trapezoid rule. A ray that leaves through a side face before reaching the previous plane
-  gets its own voxel's extinction over the part of the step inside the box. Sequential over planes, parallel
-  within a plane.
-* ``march_optical_depth``: the same optical depths by marching a ray per voxel (slow; the tests' reference).
+  plane, whose optical depth is interpolated there (clamped Catmull-Rom) and whose extinction bilinearly; the
+  segment in between is integrated with the trapezoid rule. A ray that leaves through a side face before reaching
+  the previous plane gets its own voxel's extinction over the part of the step inside the box. Sequential over
+  planes, parallel within a plane.
+* ``sun_depth_at``: the optical depth toward the sun from any point: to the next swept plane, plus that plane's
+  interpolated value (what the camera march uses).
+* ``column_optical_depth``: optical depth straight up, and of whole columns (the ambient light's occlusion).
+* ``march_optical_depth``: the same optical depths as the sweep by marching a ray per voxel (slow; the tests'
+  reference).
 * ``occupancy``: one flag per brick of ``BRICK`` voxels: whether any trilinear sample inside the brick can be
   non-zero. The camera march skips empty bricks.
 * ``below_radiance``: per grid column, the radiance reaching cloud bases from below (lit ground, or sky).
-* ``render_kernel``: the camera ray march, parallel over image rows.
+* ``render_kernel``: the camera ray march (``_trace`` per ray), parallel over image rows.
 """
 
 from __future__ import annotations
@@ -29,8 +33,8 @@ import numpy as np
 from numba import njit, prange
 
 __all__ = [
-    "BRICK", "sweep_optical_depth", "march_optical_depth", "occupancy", "below_radiance", "render_kernel",
-    "box_interval",
+    "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
+    "render_kernel", "box_interval", "sun_depth_at",
 ]
 
 BRICK = 8
@@ -182,6 +186,26 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
                     sp = scale * _bilinear_plane(density, prev, j0, j1, fy, i0, i1, fx)
                     tau[k, j, i] = tp + 0.5 * length * (here + sp)
     return tau
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def column_optical_depth(density, scale, h):
+    """(tau_up (nz, ny, nx), tau_col (ny, nx)) float32: optical depth from every voxel centre straight up to the
+    grid's top face, and of every whole column: the sweep toward +z (exact trapezoids of the piecewise-linear
+    column, half a voxel of constant extinction at either end), without its interpolation."""
+    nz, ny, nx = density.shape
+    tau = np.empty((nz, ny, nx), dtype=np.float32)
+    col = np.empty((ny, nx), dtype=np.float32)
+    half = 0.5 * scale * h
+    for j in prange(ny):
+        for i in range(nx):
+            acc = half * density[nz - 1, j, i]
+            tau[nz - 1, j, i] = acc
+            for k in range(nz - 2, -1, -1):
+                acc += half * (density[k, j, i] + density[k + 1, j, i])
+                tau[k, j, i] = acc
+            col[j, i] = acc + half * density[0, j, i]
+    return tau, col
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -396,9 +420,146 @@ def _hg(c, g):
     return INV_4PI * (1.0 - g * g) / (d * math.sqrt(d))
 
 
+@njit(cache=True, fastmath=True)
+def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ,
+           brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
+           g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance):
+    """Radiance (r, g, b) along one unit-direction ray; ``u`` in [0, 1) offsets its step lattice; ``phase`` is a
+    scratch array of the octaves' phase values."""
+    nz, ny, nx = density.shape
+    mz, my, mx = occ.shape
+    lox = origin[0]
+    loy = origin[1]
+    loz = origin[2]
+    hix = lox + h * nx
+    hiy = loy + h * ny
+    hiz = loz + h * nz
+    inv_h = 1.0 / h
+    n_oct = oct_a.shape[0]
+    sx = sun_dir[0]
+    sy = sun_dir[1]
+    sz = sun_dir[2]
+    # ground hit
+    t_ground = 1e300
+    if has_ground and dz < 0.0 and oz > 0.0:
+        t_ground = -oz / dz
+    cos_theta = sx * dx + sy * dy + sz * dz
+    for o in range(n_oct):
+        gf = g_forward * oct_c[o]
+        gb = g_back * oct_c[o]
+        phase[o] = oct_a[o] * ((1.0 - back_weight) * _hg(cos_theta, gf) + back_weight * _hg(cos_theta, gb))
+    r = 0.0
+    g = 0.0
+    b = 0.0
+    trans = 1.0
+    t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lox, loy, loz, hix, hiy, hiz)
+    t_a = max(t0, 0.0)
+    t_b = min(t1, t_ground)
+    if t_b > t_a:
+        # next lattice boundary above t_a
+        t_lo = t_a
+        t_hi = t_a + u * step
+        if t_hi <= t_lo:
+            t_hi += step
+        while t_lo < t_b:
+            # empty-space skipping at the start of the segment
+            ux = (ox + t_lo * dx - lox) * inv_h - 0.5
+            uy = (oy + t_lo * dy - loy) * inv_h - 0.5
+            uz = (oz + t_lo * dz - loz) * inv_h - 0.5
+            bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
+            by = min(max(int(math.floor(uy / brick)), 0), my - 1)
+            bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+            if occ[bz, by, bx] == 0:
+                t_next = t_b
+                if dx > 0.0 and bx < mx - 1:
+                    t_next = min(t_next, t_lo + ((bx + 1) * brick - ux) * h / dx)
+                elif dx < 0.0 and bx > 0:
+                    t_next = min(t_next, t_lo + (bx * brick - ux) * h / dx)
+                if dy > 0.0 and by < my - 1:
+                    t_next = min(t_next, t_lo + ((by + 1) * brick - uy) * h / dy)
+                elif dy < 0.0 and by > 0:
+                    t_next = min(t_next, t_lo + (by * brick - uy) * h / dy)
+                if dz > 0.0 and bz < mz - 1:
+                    t_next = min(t_next, t_lo + ((bz + 1) * brick - uz) * h / dz)
+                elif dz < 0.0 and bz > 0:
+                    t_next = min(t_next, t_lo + (bz * brick - uz) * h / dz)
+                t_next += 1e-6 * h
+                if t_next >= t_b:
+                    break
+                t_lo = t_next
+                n = math.floor((t_lo - t_a) / step - u) + 1.0
+                t_hi = t_a + (n + u) * step
+                if t_hi <= t_lo:
+                    t_hi += step
+                continue
+            seg_end = min(t_hi, t_b)
+            dt = seg_end - t_lo
+            tm = 0.5 * (t_lo + seg_end)
+            ux = (ox + tm * dx - lox) * inv_h - 0.5
+            uy = (oy + tm * dy - loy) * inv_h - 0.5
+            uz = (oz + tm * dz - loz) * inv_h - 0.5
+            i0, i1, fx = _axis(ux, nx)
+            j0, j1, fy = _axis(uy, ny)
+            k0, k1, fz = _axis(uz, nz)
+            sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+            if sigma > 0.0:
+                ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
+                if halving:  # b = 1/2: exp(-b^o tau) = exp(-b^(o+1) tau)^2, one exp for all octaves
+                    e = math.exp(-oct_b[n_oct - 1] * ts)
+                    sun = phase[n_oct - 1] * e
+                    for o in range(n_oct - 2, -1, -1):
+                        e = e * e
+                        sun += phase[o] * e
+                else:
+                    sun = 0.0
+                    for o in range(n_oct):
+                        sun += phase[o] * math.exp(-oct_b[o] * ts)
+                jr = sun * sun_irr[0]
+                jg = sun * sun_irr[1]
+                jb = sun * sun_irr[2]
+                if use_ambient:
+                    if amb_k > 0.0:
+                        tu = _trilinear(tau_up, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+                        tc = _bilinear(tau_col, j0, j1, fy, i0, i1, fx)
+                        up = 0.5 * math.exp(-amb_k * tu)
+                        down = 0.5 * math.exp(-amb_k * max(tc - tu, 0.0))
+                    else:
+                        up = 0.5
+                        down = 0.5
+                    jr += up * sky_rad[0] + down * _bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx)
+                    jg += up * sky_rad[1] + down * _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx)
+                    jb += up * sky_rad[2] + down * _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx)
+                ext = math.exp(-sigma * dt)
+                w = trans * albedo * (1.0 - ext)
+                r += w * jr
+                g += w * jg
+                b += w * jb
+                trans *= ext
+                if trans < min_transmittance:
+                    trans = 0.0
+                    break
+            t_lo = seg_end
+            t_hi = seg_end + step
+    # background: the ground where the ray meets it, else the sky
+    if trans > 0.0:
+        if t_ground < 1e300:
+            gx = ox + t_ground * dx
+            gy = oy + t_ground * dy
+            gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h,
+                                       sun_dir, amb_k, oct_a, oct_b)
+            r += trans * ground_albedo[0] * INV_PI * (sun_irr[0] * gsun + math.pi * sky_rad[0] * gsky)
+            g += trans * ground_albedo[1] * INV_PI * (sun_irr[1] * gsun + math.pi * sky_rad[1] * gsky)
+            b += trans * ground_albedo[2] * INV_PI * (sun_irr[2] * gsun + math.pi * sky_rad[2] * gsky)
+        elif has_sky:
+            r += trans * sky_rad[0]
+            g += trans * sky_rad[1]
+            b += trans * sky_rad[2]
+    return r, g, b
+
+
 @njit(cache=True, fastmath=True, parallel=True)
 def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick, origin, h,
-                  cam_pos, forward, right, true_up, tan_half, width, height,
+                  cam_pos, forward, right, true_up, tan_half, width, height, supersample,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                   albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
                   step, jitter, seed, min_transmittance, out):
@@ -410,154 +571,36 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
 
         J = E_sun sum_o a_o p(cos; c_o g) exp(-b_o tau_sun) + 1/2 [L_sky exp(-k tau_up) + L_below exp(-k tau_down)]
 
-    Segments lie on a lattice of spacing ``step`` offset by a per-pixel jitter in [0, 1) (0 without jitter), clipped
-    to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly.
+    Segments lie on a lattice of spacing ``step`` offset by a per-ray jitter in [0, 1) (0 without jitter), clipped
+    to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly. Each pixel averages
+    ``supersample`` x ``supersample`` rays through the centres of a regular grid of sub-pixels (a box filter).
     """
-    nz, ny, nx = density.shape
-    mz, my, mx = occ.shape
-    lox = origin[0]
-    loy = origin[1]
-    loz = origin[2]
-    hix = lox + h * nx
-    hiy = loy + h * ny
-    hiz = loz + h * nz
-    inv_h = 1.0 / h
     aspect = width / height
     n_oct = oct_a.shape[0]
-    sx = sun_dir[0]
-    sy = sun_dir[1]
-    sz = sun_dir[2]
+    inv = 1.0 / (supersample * supersample)
     for row in prange(height):
         phase = np.empty(n_oct, dtype=np.float64)
-        yv = (1.0 - 2.0 * (row + 0.5) / height) * tan_half
         for col in range(width):
-            xv = (2.0 * (col + 0.5) / width - 1.0) * tan_half * aspect
-            dx = forward[0] + xv * right[0] + yv * true_up[0]
-            dy = forward[1] + xv * right[1] + yv * true_up[1]
-            dz = forward[2] + xv * right[2] + yv * true_up[2]
-            norm = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-            dx *= norm
-            dy *= norm
-            dz *= norm
-            ox = cam_pos[0]
-            oy = cam_pos[1]
-            oz = cam_pos[2]
-            # ground hit
-            t_ground = 1e300
-            if has_ground and dz < 0.0 and oz > 0.0:
-                t_ground = -oz / dz
-            cos_theta = sx * dx + sy * dy + sz * dz
-            for o in range(n_oct):
-                gf = g_forward * oct_c[o]
-                gb = g_back * oct_c[o]
-                phase[o] = oct_a[o] * ((1.0 - back_weight) * _hg(cos_theta, gf) + back_weight * _hg(cos_theta, gb))
             r = 0.0
             g = 0.0
             b = 0.0
-            trans = 1.0
-            t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lox, loy, loz, hix, hiy, hiz)
-            t_a = max(t0, 0.0)
-            t_b = min(t1, t_ground)
-            if t_b > t_a:
-                u = _hash01(seed, row, col) if jitter else 0.0
-                # next lattice boundary above t_a
-                t_lo = t_a
-                t_hi = t_a + u * step
-                if t_hi <= t_lo:
-                    t_hi += step
-                while t_lo < t_b:
-                    # empty-space skipping at the start of the segment
-                    ux = (ox + t_lo * dx - lox) * inv_h - 0.5
-                    uy = (oy + t_lo * dy - loy) * inv_h - 0.5
-                    uz = (oz + t_lo * dz - loz) * inv_h - 0.5
-                    bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
-                    by = min(max(int(math.floor(uy / brick)), 0), my - 1)
-                    bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
-                    if occ[bz, by, bx] == 0:
-                        t_next = t_b
-                        if dx > 0.0 and bx < mx - 1:
-                            t_next = min(t_next, t_lo + ((bx + 1) * brick - ux) * h / dx)
-                        elif dx < 0.0 and bx > 0:
-                            t_next = min(t_next, t_lo + (bx * brick - ux) * h / dx)
-                        if dy > 0.0 and by < my - 1:
-                            t_next = min(t_next, t_lo + ((by + 1) * brick - uy) * h / dy)
-                        elif dy < 0.0 and by > 0:
-                            t_next = min(t_next, t_lo + (by * brick - uy) * h / dy)
-                        if dz > 0.0 and bz < mz - 1:
-                            t_next = min(t_next, t_lo + ((bz + 1) * brick - uz) * h / dz)
-                        elif dz < 0.0 and bz > 0:
-                            t_next = min(t_next, t_lo + (bz * brick - uz) * h / dz)
-                        t_next += 1e-6 * h
-                        if t_next >= t_b:
-                            break
-                        t_lo = t_next
-                        n = math.floor((t_lo - t_a) / step - u) + 1.0
-                        t_hi = t_a + (n + u) * step
-                        if t_hi <= t_lo:
-                            t_hi += step
-                        continue
-                    seg_end = min(t_hi, t_b)
-                    dt = seg_end - t_lo
-                    tm = 0.5 * (t_lo + seg_end)
-                    ux = (ox + tm * dx - lox) * inv_h - 0.5
-                    uy = (oy + tm * dy - loy) * inv_h - 0.5
-                    uz = (oz + tm * dz - loz) * inv_h - 0.5
-                    i0, i1, fx = _axis(ux, nx)
-                    j0, j1, fy = _axis(uy, ny)
-                    k0, k1, fz = _axis(uz, nz)
-                    sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
-                    if sigma > 0.0:
-                        ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
-                        if halving:  # b = 1/2: exp(-b^o tau) = exp(-b^(o+1) tau)^2, one exp for all octaves
-                            e = math.exp(-oct_b[n_oct - 1] * ts)
-                            sun = phase[n_oct - 1] * e
-                            for o in range(n_oct - 2, -1, -1):
-                                e = e * e
-                                sun += phase[o] * e
-                        else:
-                            sun = 0.0
-                            for o in range(n_oct):
-                                sun += phase[o] * math.exp(-oct_b[o] * ts)
-                        jr = sun * sun_irr[0]
-                        jg = sun * sun_irr[1]
-                        jb = sun * sun_irr[2]
-                        if use_ambient:
-                            if amb_k > 0.0:
-                                tu = _trilinear(tau_up, k0, k1, fz, j0, j1, fy, i0, i1, fx)
-                                tc = _bilinear(tau_col, j0, j1, fy, i0, i1, fx)
-                                up = 0.5 * math.exp(-amb_k * tu)
-                                down = 0.5 * math.exp(-amb_k * max(tc - tu, 0.0))
-                            else:
-                                up = 0.5
-                                down = 0.5
-                            jr += up * sky_rad[0] + down * _bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx)
-                            jg += up * sky_rad[1] + down * _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx)
-                            jb += up * sky_rad[2] + down * _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx)
-                        ext = math.exp(-sigma * dt)
-                        w = trans * albedo * (1.0 - ext)
-                        r += w * jr
-                        g += w * jg
-                        b += w * jb
-                        trans *= ext
-                        if trans < min_transmittance:
-                            trans = 0.0
-                            break
-                    t_lo = seg_end
-                    t_hi = seg_end + step
-            # background: the ground where the ray meets it, else the sky
-            if trans > 0.0:
-                if t_ground < 1e300:
-                    gx = ox + t_ground * dx
-                    gy = oy + t_ground * dy
-                    gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h,
-                                               sun_dir, amb_k, oct_a, oct_b)
-                    r += trans * ground_albedo[0] * INV_PI * (sun_irr[0] * gsun + math.pi * sky_rad[0] * gsky)
-                    g += trans * ground_albedo[1] * INV_PI * (sun_irr[1] * gsun + math.pi * sky_rad[1] * gsky)
-                    b += trans * ground_albedo[2] * INV_PI * (sun_irr[2] * gsun + math.pi * sky_rad[2] * gsky)
-                elif has_sky:
-                    r += trans * sky_rad[0]
-                    g += trans * sky_rad[1]
-                    b += trans * sky_rad[2]
-            out[row, col, 0] = r
-            out[row, col, 1] = g
-            out[row, col, 2] = b
+            for sub_y in range(supersample):
+                yv = (1.0 - 2.0 * (row + (sub_y + 0.5) / supersample) / height) * tan_half
+                for sub_x in range(supersample):
+                    xv = (2.0 * (col + (sub_x + 0.5) / supersample) / width - 1.0) * tan_half * aspect
+                    dx = forward[0] + xv * right[0] + yv * true_up[0]
+                    dy = forward[1] + xv * right[1] + yv * true_up[1]
+                    dz = forward[2] + xv * right[2] + yv * true_up[2]
+                    norm = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+                    u = _hash01(seed, row * supersample + sub_y, col * supersample + sub_x) if jitter else 0.0
+                    rr, gg, bb = _trace(cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase,
+                                        density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick,
+                                        origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
+                                        albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k,
+                                        use_ambient, step, min_transmittance)
+                    r += rr
+                    g += gg
+                    b += bb
+            out[row, col, 0] = r * inv
+            out[row, col, 1] = g * inv
+            out[row, col, 2] = b * inv

@@ -105,9 +105,9 @@ class Sky:
 
 @dataclass(frozen=True, eq=False)
 class Ground:
-    """A Lambertian plane at z = 0; ``albedo`` RGB in [0, 1] (default a dry grassland, about 0.2)."""
+    """A Lambertian plane at z = 0; ``albedo`` RGB in [0, 1] (default a dull grassland, about 0.14)."""
 
-    albedo: np.ndarray = (0.17, 0.2, 0.12)  # type: ignore[assignment]
+    albedo: np.ndarray = (0.13, 0.15, 0.11)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "albedo", _rgb("ground albedo", self.albedo, high=1.0))

@@ -51,7 +51,7 @@ class RenderParams:
     """Sky radiance scale (pale blue; 0.3 gives a bright afternoon sky at the default exposure)."""
     ground: bool = True
     """Draw a ground plane (z = 0) with the clouds' shadows."""
-    octaves: int = 4
+    octaves: int = 8
     """Octaves of the multiple-scattering approximation (1: single scattering)."""
     max_voxels: int = 8_000_000
     """Voxel budget of the density grid (its resolution follows from the animation's bounds)."""

@@ -54,9 +54,10 @@ rho_w = 1000 kg/m^3 and an effective droplet radius r_e = 15 micrometres (geomet
 
 @dataclass(frozen=True)
 class RenderSettings:
-    """Every knob of ``render``; the defaults make the pictures in docs/rendering.md.
+    """Every knob of ``render`` (docs/rendering.md has the table and the reasons for the defaults).
 
-    ``"paper"`` shading uses only ``extinction_per_qc``, ``albedo``, ``min_transmittance`` and ``threads``.
+    ``"paper"`` shading uses only ``extinction_per_qc``, ``albedo``, ``supersample``, ``min_transmittance`` and
+    ``threads``.
     """
 
     extinction_per_qc: float = EXTINCTION_PER_QC
@@ -86,6 +87,9 @@ class RenderSettings:
     0 leaves it unoccluded. Also dims the sky light on the ground under the cloud. >= 0."""
     step_voxels: float = 0.5
     """Camera-ray step, in voxels (0.05..4)."""
+    supersample: int = 1
+    """Each pixel averages supersample^2 rays on a regular sub-pixel grid (a box filter, like Mitsuba's ``box``
+    pixel filter); 1: one ray through the pixel centre. 1..8."""
     jitter: bool = True
     """Offset each pixel's step lattice by a hashed random fraction of a step (no banding; deterministic)."""
     seed: int = 0
@@ -111,6 +115,7 @@ class RenderSettings:
         s(self, "octave_phase", as_real("settings.octave_phase", self.octave_phase, 0.0, 1.0))
         s(self, "ambient_attenuation", as_real("settings.ambient_attenuation", self.ambient_attenuation, 0.0, 1e3))
         s(self, "step_voxels", as_real("settings.step_voxels", self.step_voxels, 0.05, 4.0))
+        s(self, "supersample", as_int("settings.supersample", self.supersample, 1, 8))
         if not isinstance(self.jitter, (bool, np.bool_)):
             raise ValueError(f"settings.jitter must be a bool, got {self.jitter!r}")
         s(self, "jitter", bool(self.jitter))
@@ -285,22 +290,22 @@ def render(
             perm, iperm, sp = _sweep_layout(sun_dir)
             tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
         if amb_k > 0.0 and use_ambient:
-            tau_up = kernels.sweep_optical_depth(d, k, h, 1.0, 0.0, 0.0)
-            tau_col = np.ascontiguousarray(tau_up[0] + np.float32(0.5 * h * k) * d[0])
+            tau_up, tau_col = kernels.column_optical_depth(d, k, h)
         else:
             tau_up = np.zeros((1, 1, 1), dtype=np.float32)
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
-        below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, sun_irr, sky_rad, ground_albedo,
-                                       ground is not None, amb_k, oct_a, oct_b)
+        below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, sun_irr, sky_rad,
+                                       ground_albedo, ground is not None, amb_k, oct_a, oct_b)
         occ = kernels.occupancy(d, kernels.BRICK)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
         kernels.render_kernel(
             d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
             camera.position.astype(np.float64), forward, right, true_up,
-            math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height,
+            math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, settings.supersample,
             sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
-            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k, use_ambient,
+            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
+            use_ambient,
             step, jitter, settings.seed, settings.min_transmittance, out,
         )
     return out

@@ -1,6 +1,7 @@
 """From linear HDR radiance to 8-bit sRGB: the one tone map every picture and the Mitsuba comparison use.
 
-``tonemap_float(hdr, exposure)``, per channel:
+``tonemap_float(hdr, exposure)``, per channel (default exposure ``DEFAULT_EXPOSURE = 2``: with the default lights,
+the sunlit side of a thick cloud rendered with ``"physical"`` shading comes out white, not grey):
 
 1. ``x = exposure * hdr`` (negative values and NaN become 0);
 2. the ACES filmic curve as fitted by Narkowicz (2015):
@@ -20,7 +21,9 @@ import numpy as np
 
 from cumuliform.validation import as_real
 
-__all__ = ["tonemap", "tonemap_float", "aces_filmic", "srgb_encode"]
+__all__ = ["tonemap", "tonemap_float", "aces_filmic", "srgb_encode", "DEFAULT_EXPOSURE"]
+
+DEFAULT_EXPOSURE = 2.0
 
 
 def aces_filmic(x: np.ndarray) -> np.ndarray:
@@ -35,7 +38,7 @@ def srgb_encode(y: np.ndarray) -> np.ndarray:
     return np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(y, 1.0 / 2.4) - 0.055)
 
 
-def tonemap_float(hdr: np.ndarray, exposure: float = 1.0) -> np.ndarray:
+def tonemap_float(hdr: np.ndarray, exposure: float = DEFAULT_EXPOSURE) -> np.ndarray:
     """sRGB-encoded values in [0, 1], float32, same shape as ``hdr``."""
     exposure = as_real("exposure", exposure, 0.0, math.inf)
     x = np.asarray(hdr, dtype=np.float64) * exposure
@@ -43,6 +46,6 @@ def tonemap_float(hdr: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     return srgb_encode(aces_filmic(x)).astype(np.float32)
 
 
-def tonemap(hdr: np.ndarray, exposure: float = 1.0) -> np.ndarray:
+def tonemap(hdr: np.ndarray, exposure: float = DEFAULT_EXPOSURE) -> np.ndarray:
     """8-bit sRGB: ``round(255 * tonemap_float(hdr, exposure))``."""
     return np.rint(tonemap_float(hdr, exposure) * 255.0).astype(np.uint8)
