@@ -10,18 +10,19 @@ from pathlib import Path
 from typing import BinaryIO
 
 
-def _open_temp(target: Path) -> tuple[Path, BinaryIO]:
-    """A fresh hidden temp file beside ``target`` (same file system, so the rename is atomic).
+def _reserve_temp(target: Path, suffix: str = "") -> Path:
+    """A fresh hidden temp file beside ``target`` (same file system, so the rename is atomic), created empty.
 
-    os.open honours the umask, unlike mkstemp, so outputs get ordinary permissions.
+    O_EXCL reserves the name; os.open honours the umask, unlike mkstemp, so outputs get ordinary permissions.
     """
     while True:
-        temp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
+        temp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp{suffix}")
         try:
             fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
         except FileExistsError:
             continue
-        return temp, os.fdopen(fd, "wb")
+        os.close(fd)
+        return temp
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -39,25 +40,39 @@ def _fsync_directory(directory: Path) -> None:
 
 
 @contextmanager
+def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temp *path* beside ``path`` that replaces it only if the block finishes without an exception.
+
+    For writers that take a file name, not a file object (OpenEXR, ffmpeg, USD). The temp file exists (empty)
+    when the block starts, named ``.NAME.<random>.tmp`` + ``suffix`` (default: ``path``'s own suffix, so tools
+    that pick the format from the extension see the right one). Afterwards it is fsynced and renamed over
+    ``path``; on any exception (KeyboardInterrupt included) it is removed and ``path`` is untouched. Parent
+    directories are created.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    temp = _reserve_temp(target, target.suffix if suffix is None else suffix)
+    try:
+        yield temp
+        with open(temp, "rb+") as done:
+            os.fsync(done.fileno())
+        os.replace(temp, target)
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    _fsync_directory(target.parent)
+
+
+@contextmanager
 def atomic_output(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     """Yield a binary file that replaces ``path`` only when the block finishes without an exception.
 
     Parent directories are created. On any exception (KeyboardInterrupt included) the temp file is removed
     and ``path`` is untouched.
     """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    temp, f = _open_temp(target)
-    try:
-        with f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(temp, target)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
-    _fsync_directory(target.parent)
+    with atomic_path(path, suffix="") as temp, open(temp, "wb") as f:
+        yield f
+        f.flush()
 
 
 def save_figure(fig, path: str | os.PathLike[str], dpi: int = 100) -> Path:

@@ -19,16 +19,14 @@ from __future__ import annotations
 import bisect
 import math
 import os
-import secrets
-from collections.abc import Iterable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Literal, Union
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from cumuliform.atomic import _fsync_directory, atomic_output
+from cumuliform.atomic import atomic_output, atomic_path
 from cumuliform.validation import as_int
 
 __all__ = [
@@ -52,41 +50,6 @@ _HALF_MAX = float(np.finfo(np.float16).max)  # 65504
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# atomic writes for libraries that want a file name rather than a file object
-
-
-@contextmanager
-def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iterator[Path]:
-    """Yield a fresh temp *path* beside ``path``; it replaces ``path`` only if the block finishes normally.
-
-    For writers that take a file name, not a file object (OpenEXR, ffmpeg). The temp file exists (empty) when
-    the block starts, named ``.NAME.<random>.tmp`` + ``suffix`` (default: ``path``'s own suffix, so tools
-    that pick the format from the extension see the right one). After the block it is fsynced, renamed over
-    ``path`` and the directory fsynced; on any exception (KeyboardInterrupt included) it is removed and
-    ``path`` is untouched. Parent directories are created.
-    """
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    suffix = target.suffix if suffix is None else suffix
-    while True:  # the naming of atomic_output's temp files, plus the suffix; O_EXCL reserves the name
-        temp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp{suffix}")
-        try:
-            fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-        except FileExistsError:
-            continue
-        os.close(fd)
-        break
-    try:
-        yield temp
-        with open(temp, "rb+") as done:
-            os.fsync(done.fileno())
-        os.replace(temp, target)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
-    _fsync_directory(target.parent)
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # argument checks
 

@@ -31,7 +31,7 @@ import numpy as np
 import plyfile
 
 from cumuliform.atomic import atomic_output
-from cumuliform.export.images import atomic_path
+from cumuliform.atomic import atomic_path
 from cumuliform.validation import as_real, is_finite_real
 
 __all__ = ["ATTRIBUTES", "REQUIRED_ATTRIBUTES", "check_attributes", "particle_attributes", "write_ply",

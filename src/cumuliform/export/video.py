@@ -22,7 +22,8 @@ import numpy as np
 from PIL import Image
 
 from cumuliform.atomic import atomic_output
-from cumuliform.export.images import ImageSource, atomic_path, load_rgb8
+from cumuliform.atomic import atomic_path
+from cumuliform.export.images import ImageSource, load_rgb8
 from cumuliform.validation import as_int, as_real
 
 __all__ = ["write_mp4", "write_gif", "even_size"]
