@@ -70,3 +70,16 @@ def test_a_single_frame_and_bad_options(tmp_path, cached_default_primitive):
                               *bad], capture_output=True, text=True)
         assert run.returncode == 2
         assert len(run.stderr.strip().splitlines()) == 1 and message in run.stderr
+
+
+def test_an_unwritable_output_is_one_line_and_earlier_frames_stay(tmp_path, cached_default_primitive):
+    out = tmp_path / "run"
+    assert main(["run", "fig6", "--out", str(out), "--frames", "450:491", *FAST]) == 0
+    kept = {p.name: p.read_bytes() for p in (out / "frames").glob("*.png")}
+    exports = out / "exports"
+    exports.write_text("a file where the exports folder should be")
+    run = subprocess.run([sys.executable, "-m", "cumuliform.cli", "run", "fig6", "--out", str(out), "--frames",
+                          "450:491", "--export", "ply", *FAST], capture_output=True, text=True)
+    assert run.returncode == 1
+    assert len(run.stderr.strip().splitlines()) == 1 and "exports" in run.stderr and "Traceback" not in run.stderr
+    assert {p.name: p.read_bytes() for p in (out / "frames").glob("*.png")} == kept
