@@ -83,3 +83,15 @@ def test_an_unwritable_output_is_one_line_and_earlier_frames_stay(tmp_path, cach
     assert run.returncode == 1
     assert len(run.stderr.strip().splitlines()) == 1 and "exports" in run.stderr and "Traceback" not in run.stderr
     assert {p.name: p.read_bytes() for p in (out / "frames").glob("*.png")} == kept
+
+
+def test_openvdb_export_can_carry_level_and_temperature_grids(tmp_path, cached_default_primitive):
+    out = tmp_path / "grids"
+    assert main(["run", "fig6", "--out", str(out), "--frames", "491", "--export", "vdb",
+                 "--vdb-grids", "level,temperature", *FAST]) == 0
+    grids, _ = read_vdb(out / "exports" / "density_00491.vdb")
+    assert set(grids) == {"density", "level", "temperature"}
+    density, level, temperature = (grids[name].dense() for name in ("density", "level", "temperature"))
+    cloud = density > 0
+    assert 1.0 <= level[cloud].min() and level[cloud].max() <= 5.0  # fig6 allows 5 levels
+    assert 250.0 < temperature[cloud].min() and temperature[cloud].max() < 310.0  # kelvin, in-cloud air

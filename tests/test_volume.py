@@ -304,3 +304,18 @@ def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(de
     assert free.max() > ceiling  # overlapping copies add up ...
     assert clipped.max() == pytest.approx(ceiling, rel=1e-6)  # ... up to the ceiling
     np.testing.assert_array_equal(clipped[free <= ceiling], free[free <= ceiling])
+
+
+def test_weighted_mean_grid_averages_values_by_weight():
+    from cumuliform.volume import GridSpec, weighted_mean
+
+    grid = GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(4, 4, 4))
+    centre = np.array([[1.5, 1.5, 1.5]], np.float32)  # exactly on a voxel centre
+    positions = np.repeat(centre, 2, axis=0)
+    mean = weighted_mean(positions, np.array([1.0, 3.0], np.float32), np.array([2.0, 6.0], np.float32), grid, 1)
+    assert mean[1, 1, 1] == pytest.approx((1 * 2 + 3 * 6) / 4)
+    assert np.count_nonzero(mean) == 1  # no weight, no value
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(0.5, 3.5, (500, 3)).astype(np.float32)
+    flat = weighted_mean(cloud, rng.uniform(0.1, 1, 500).astype(np.float32), np.full(500, 7.0, np.float32), grid, 2)
+    np.testing.assert_allclose(flat[flat > 0], 7.0, rtol=1e-5)

@@ -171,7 +171,7 @@ def _render_overrides(args: argparse.Namespace, params):
 
 
 def _run_command(args: argparse.Namespace) -> None:
-    from cumuliform.run import check_exports, run_scene
+    from cumuliform.run import VDB_GRIDS, check_exports, run_scene
 
     try:
         scene = load_scene(args.scene)
@@ -182,9 +182,12 @@ def _run_command(args: argparse.Namespace) -> None:
         exports = check_exports([k.strip() for k in args.export.split(",") if k.strip()] if args.export else [])
     except ValueError as error:
         raise CommandError(f"--export: {error}") from None
+    vdb_grids = ["density", *[g.strip() for g in (args.vdb_grids or "").split(",") if g.strip() and g != "density"]]
+    if any(g not in VDB_GRIDS for g in vdb_grids):
+        raise CommandError(f"--vdb-grids {args.vdb_grids!r}: expected a comma list of {', '.join(VDB_GRIDS)}")
     with _PhaseBars(args.quiet) as progress:
         outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, exports=exports,
-                            half_vdb=args.half, overwrite=args.overwrite, progress=progress)
+                            half_vdb=args.half, vdb_grids=vdb_grids, overwrite=args.overwrite, progress=progress)
     if not args.quiet:
         stats = outputs.stats
         r = stats["render"]
@@ -259,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="comma list of vdb (OpenVDB density per frame), ply, npz (particle caches per frame), "
                           "usd (one time-sampled USD points file), e.g. --export vdb,ply")
     run.add_argument("--half", action="store_true", help="store OpenVDB grids as half floats")
+    run.add_argument("--vdb-grids", metavar="GRIDS",
+                     help="extra OpenVDB grids beside density: level (mean recursion level), temperature (K)")
     run.add_argument("--overwrite", action="store_true", help="redo frames and exports already on disk")
     run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
     run.add_argument("--quiet", action="store_true", help="no progress bars or summary")

@@ -111,6 +111,7 @@ class PrimitiveFrames:
     counts: np.ndarray  # (F,) int64: Nf(s)
     anchor: np.ndarray  # (3,) float32
     cloud_water: np.ndarray | None = None  # (F, N) float32 kg/kg (memory-mapped), for rendering density
+    temperature: np.ndarray | None = None  # (F, N) float32 K (memory-mapped), for an exported temperature grid
 
     @classmethod
     def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
@@ -118,7 +119,7 @@ class PrimitiveFrames:
         later = base[primitive.n_frames // 2:]
         height = float(np.nanmedian(later)) if np.isfinite(later).any() else 0.0
         return cls(primitive.positions, primitive.counts(), np.array([0.0, 0.0, height], np.float32),
-                   primitive.cloud_water)
+                   primitive.cloud_water, primitive.temperature)
 
     @property
     def n_frames(self) -> int:
@@ -370,11 +371,11 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, o
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _copy_water(water, f0, f1, w, counts, offsets, out):
-    """out[offsets[c] + i] = lerp(q_c[f0_c, i], q_c[f1_c, i], w_c): each particle's cloud water (kg/kg)."""
+def _copy_field(field, f0, f1, w, counts, offsets, out):
+    """out[offsets[c] + i] = lerp(q[f0_c, i], q[f1_c, i], w_c): a per-particle primitive field, copy by copy."""
     for c in prange(counts.shape[0]):
-        a = water[f0[c]]
-        b = water[f1[c]]
+        a = field[f0[c]]
+        b = field[f1[c]]
         wc = np.float32(w[c])
         o = out[offsets[c]: offsets[c] + counts[c]]
         for i in range(counts[c]):
@@ -420,8 +421,16 @@ class CloudMapper:
     def cloud_water(self, frame: CloudFrame, out: np.ndarray | None = None) -> np.ndarray:
         """Cloud water (kg/kg) of every particle of ``frame``, interpolated in s like its position: the density a
         renderer splats. ``out``: an optional reusable float32 buffer of at least len(frame.positions) values."""
-        if self.primitive.cloud_water is None:
-            raise ValueError("this primitive carries no cloud water")
+        return self._particle_field(frame, self.primitive.cloud_water, "cloud water", out)
+
+    def temperature(self, frame: CloudFrame, out: np.ndarray | None = None) -> np.ndarray:
+        """Temperature (K) of every particle of ``frame``, interpolated in s like its position."""
+        return self._particle_field(frame, self.primitive.temperature, "temperature", out)
+
+    def _particle_field(self, frame: CloudFrame, field_values: np.ndarray | None, what: str,
+                        out: np.ndarray | None) -> np.ndarray:
+        if field_values is None:
+            raise ValueError(f"this primitive carries no {what}")
         g = self.genealogy
         s = g.speed[frame.copies] * (frame.step - g.t0[frame.copies])
         f0, f1, w = self.primitive.frame_of(s)
@@ -430,5 +439,5 @@ class CloudMapper:
             out = np.empty(total, np.float32)
         elif out.dtype != np.float32 or out.ndim != 1 or out.size < total:
             raise ValueError(f"out must be a flat float32 buffer of at least {total} values")
-        _copy_water(self.primitive.cloud_water, f0, f1, w, self.primitive.counts[f0], frame.offsets, out)
+        _copy_field(field_values, f0, f1, w, self.primitive.counts[f0], frame.offsets, out)
         return out[:total]

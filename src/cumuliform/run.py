@@ -29,7 +29,8 @@ from cumuliform.render import render, tonemap
 from cumuliform.render.params import RenderParams
 from cumuliform.report import run_stats, save_counts_plot
 from cumuliform.scene import Scene
-from cumuliform.volume import FrameBuffers, animation_grid, cloud_water_ceiling, frame_density
+from cumuliform.volume import (FrameBuffers, animation_grid, cloud_water_ceiling, frame_density, particle_weights,
+                               weighted_mean)
 
 Progress = Callable[[str, int, int], None]
 """progress(phase, done, total) for "primitive", "genealogy" and "render"."""
@@ -64,6 +65,11 @@ def export_path(out: Path, kind: str, step: int | None = None) -> Path:
     return out / "exports" / f"{name}_{step:05d}.{kind}"
 
 
+VDB_GRIDS = ("density", "level", "temperature")
+"""Grids an OpenVDB export may hold: cloud water (kg/kg), and the cloud-water-weighted mean recursion level and
+temperature (K) of each voxel."""
+
+
 def check_exports(kinds: list[str]) -> list[str]:
     unknown = [k for k in kinds if k not in EXPORTS]
     if unknown:
@@ -89,6 +95,7 @@ def _prepare_frames_dir(out: Path, fingerprint: str) -> None:
 
 def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = None, exr: bool = False,
               gif: bool = True, exports: tuple[str, ...] | list[str] = (), half_vdb: bool = False,
+              vdb_grids: tuple[str, ...] | list[str] = ("density",),
               overwrite: bool = False, threads: int | None = None, progress: Progress | None = None,
               simulation: HybridSimulation | None = None) -> RunOutputs:
     """Simulate ``scene`` and render its animation into ``out`` (frames/, animation.mp4, animation.gif,
@@ -100,6 +107,9 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     out = Path(out)
     params = params or scene.render
     exports = check_exports(list(exports))
+    unknown = [g for g in vdb_grids if g not in VDB_GRIDS]
+    if unknown or "density" not in vdb_grids:
+        raise ValueError(f"vdb grids {list(vdb_grids)!r}: expected density plus any of {', '.join(VDB_GRIDS[1:])}")
     out.mkdir(parents=True, exist_ok=True)
     sim = simulation or HybridSimulation.build(scene, progress=progress)
     steps = params.steps(sim.steps, sim.record.first_condensation_step)
@@ -138,8 +148,8 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
             rendered += 1
         t2 = time.perf_counter()
         if "vdb" in wanted:
-            write_vdb(wanted["vdb"], {"density": density}, transform=grid, half=half_vdb,
-                      metadata={"scene": scene.name, "step": int(step)})
+            write_vdb(wanted["vdb"], _vdb_grids(sim, step, grid, density, vdb_grids, threads), transform=grid,
+                      half=half_vdb, metadata={"scene": scene.name, "step": int(step)})
         if "ply" in wanted or "npz" in wanted or "usd" in exports:
             frame = sim.cloud_particles(step, out=buffers.positions)
             attributes = particle_attributes(sim, frame, sim.mapper.cloud_water(frame, out=buffers.water))
@@ -182,6 +192,19 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     stats["exports"] = {kind: _export_bytes(out, kind) for kind in exports}
     save_json(stats, out / "stats.json")
     return RunOutputs(paths, steps, video, animated, sheet, stats)
+
+
+def _vdb_grids(sim: HybridSimulation, step: int, grid, density: np.ndarray, names, threads) -> dict[str, np.ndarray]:
+    grids = {"density": density}
+    if len(names) > 1:
+        frame = sim.cloud_particles(step)
+        weights = particle_weights(sim, frame)
+        if "level" in names:
+            grids["level"] = weighted_mean(frame.positions, weights, frame.level.astype(np.float32), grid, threads)
+        if "temperature" in names:
+            grids["temperature"] = weighted_mean(frame.positions, weights, sim.mapper.temperature(frame), grid,
+                                                 threads)
+    return grids
 
 
 def _export_bytes(out: Path, kind: str) -> dict[str, Any]:

@@ -303,6 +303,15 @@ def splat(positions: np.ndarray, weights: np.ndarray, grid: GridSpec, threads: i
     return splat_with_loss(positions, weights, grid, threads, out, workspace).density
 
 
+def weighted_mean(positions: np.ndarray, weights: np.ndarray, values: np.ndarray, grid: GridSpec,
+                  threads: int | None = None, workspace: SplatWorkspace | None = None) -> np.ndarray:
+    """Per voxel, the weight-averaged value of the particles splatted there, 0 where no weight fell: e.g. the
+    mean recursion level or temperature of a voxel's cloud, for extra grids beside the density."""
+    total = splat(positions, weights, grid, threads, workspace=workspace)
+    product = splat(positions, (weights * values).astype(np.float32), grid, threads, workspace=workspace)
+    return np.divide(product, total, out=np.zeros_like(total), where=total > 0)
+
+
 @njit(cache=True, parallel=True)
 def _splat_private(positions, weights, ox, oy, oz, inv_size, nx, ny, nz, grids, deposited, lost):
     """Chunk t of the particles -> the flat grid ``grids[t]``: no two threads ever write one grid, so no update
