@@ -95,3 +95,16 @@ def test_openvdb_export_can_carry_level_and_temperature_grids(tmp_path, cached_d
     cloud = density > 0
     assert 1.0 <= level[cloud].min() and level[cloud].max() <= 5.0  # fig6 allows 5 levels
     assert 250.0 < temperature[cloud].min() and temperature[cloud].max() < 310.0  # kelvin, in-cloud air
+
+
+def test_mitsuba_renderer_makes_final_frames_of_the_same_scene(tmp_path, cached_default_primitive):
+    builtin, traced = tmp_path / "builtin", tmp_path / "mitsuba"
+    assert main(["run", "fig6", "--out", str(builtin), "--frames", "491", *FAST]) == 0
+    assert main(["run", "fig6", "--out", str(traced), "--frames", "491", "--renderer", "mitsuba", "--spp", "4",
+                 *FAST]) == 0
+    a = np.asarray(Image.open(builtin / "frames" / "frame_00491.png"), np.float64)
+    b = np.asarray(Image.open(traced / "frames" / "frame_00491.png"), np.float64)
+    assert a.shape == b.shape == (64, 96, 3)
+    # same camera, sun, sky and ground: the pictures agree on average (the path tracer is noisy at 4 spp)
+    assert abs(a.mean() - b.mean()) < 0.15 * a.mean()
+    assert json.loads((traced / "stats.json").read_text())["render"]["renderer"] == "mitsuba"

@@ -164,6 +164,10 @@ def _render_overrides(args: argparse.Namespace, params):
         changes["view"] = args.view
     if args.shading:
         changes["shading"] = args.shading
+    if args.renderer:
+        changes["renderer"] = args.renderer
+    if args.spp is not None:
+        changes["mitsuba_spp"] = args.spp
     try:
         return dataclasses.replace(params, **changes)
     except ValueError as error:
@@ -257,6 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--frames", metavar="START:END", help="steps to render: START:END, START:, :END or one STEP")
     run.add_argument("--view", choices=("side", "above", "below"), help="camera view")
     run.add_argument("--shading", choices=("physical", "paper"), help="shading model")
+    run.add_argument("--renderer", choices=("builtin", "mitsuba"),
+                     help="builtin (fast, default) or mitsuba (path traced, multiple scattering: final quality)")
+    run.add_argument("--spp", type=_int_at_least(1), help="samples per pixel of the mitsuba renderer (default 64)")
     run.add_argument("--exr", action="store_true", help="also write float OpenEXR frames")
     run.add_argument("--export", metavar="KINDS",
                      help="comma list of vdb (OpenVDB density per frame), ply, npz (particle caches per frame), "

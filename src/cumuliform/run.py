@@ -140,7 +140,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
             splat_s += time.perf_counter() - t0
         if need_picture:
             t1 = time.perf_counter()
-            hdr = render(density, grid, camera, sun, sky, ground, params.shading, settings)
+            hdr = _render_frame(params, density, grid, camera, sun, sky, ground, settings, step)
             render_s += time.perf_counter() - t1
             write_png(path, tonemap(hdr, params.exposure))
             if exr:
@@ -182,6 +182,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
         "frames": len(steps), "rendered_now": rendered, "resumed": len(steps) - rendered,
         "first_step": steps[0], "last_step": steps[-1], "every_steps": params.every_steps,
         "resolution": [params.width, params.height], "view": params.view, "shading": params.shading,
+        "renderer": params.renderer,
         "grid_shape_zyx": list(grid.shape), "voxel_size_m": float(grid.voxel_size),
         "splat_s_per_frame": splat_s / rendered if rendered else None,
         "render_s_per_frame": render_s / rendered if rendered else None,
@@ -192,6 +193,16 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     stats["exports"] = {kind: _export_bytes(out, kind) for kind in exports}
     save_json(stats, out / "stats.json")
     return RunOutputs(paths, steps, video, animated, sheet, stats)
+
+
+def _render_frame(params: RenderParams, density, grid, camera, sun, sky, ground, settings, step: int) -> np.ndarray:
+    """Linear HDR RGB of one frame, by the builtin renderer or by Mitsuba 3 (path traced, seeded by the step)."""
+    if params.renderer == "mitsuba":
+        from cumuliform.render.mitsuba_reference import render_mitsuba
+
+        return render_mitsuba(density, grid, camera, sun, settings, max_depth=params.mitsuba_max_depth,
+                              spp=params.mitsuba_spp, seed=step, sky=sky, ground=ground)
+    return render(density, grid, camera, sun, sky, ground, params.shading, settings)
 
 
 def _vdb_grids(sim: HybridSimulation, step: int, grid, density: np.ndarray, names, threads) -> dict[str, np.ndarray]:

@@ -31,7 +31,7 @@ import sys
 import numpy as np
 
 from cumuliform.render.camera import Camera
-from cumuliform.render.lights import Sun
+from cumuliform.render.lights import Ground, Sky, Sun
 from cumuliform.render.renderer import RenderSettings, grid_frame
 
 __all__ = ["choose_variant", "mitsuba_scene", "render_mitsuba", "ValidationScene", "error_vs_reference"]
@@ -68,8 +68,11 @@ def mitsuba_scene(
     max_depth: int = 2,
     spp: int = 256,
     seed: int = 0,
+    sky: Sky | None = None,
+    ground: Ground | None = None,
 ) -> dict:
-    """The Mitsuba scene dictionary (call after ``mitsuba.set_variant``)."""
+    """The Mitsuba scene dictionary (call after ``mitsuba.set_variant``). ``sky`` adds a constant environment
+    emitter and ``ground`` a diffuse plane at z = 0 (for final frames; the validation uses neither)."""
     import mitsuba as mi
 
     settings = settings or RenderSettings()
@@ -99,13 +102,25 @@ def mitsuba_scene(
         "phase": phase,
     }
 
-    return {
+    extras: dict = {}
+    if sky is not None:
+        extras["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": np.asarray(sky.radiance).tolist()}}
+    if ground is not None:
+        reach = 50.0 * float(extent.max())
+        extras["ground"] = {
+            "type": "rectangle",
+            "to_world": T().translate([float(centre[0]), float(centre[1]), 0.0]).scale([reach, reach, 1.0]),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": np.asarray(ground.albedo).tolist()}},
+        }
+    return extras | {
         "type": "scene",
         "integrator": {"type": "volpath", "max_depth": int(max_depth), "rr_depth": 1000},
         "sensor": {
             "type": "perspective",
             "fov": camera.fov_deg,
             "fov_axis": "y",
+            "near_clip": 1.0,
+            "far_clip": 1e7,  # metres: the default 1e4 would cut the ground plane off at 10 km
             "to_world": T().look_at(origin=camera.position.tolist(), target=camera.target.tolist(),
                                     up=camera.up.tolist()),
             "film": {"type": "hdrfilm", "width": camera.width, "height": camera.height,
@@ -136,12 +151,14 @@ def render_mitsuba(
     spp: int = 256,
     seed: int = 0,
     variant: str | None = None,
+    sky: Sky | None = None,
+    ground: Ground | None = None,
 ) -> np.ndarray:
     """Linear RGB float32 (height, width, 3) rendered by Mitsuba 3 (see the module docstring)."""
     import mitsuba as mi
 
     mi.set_variant(variant or choose_variant())
-    scene = mi.load_dict(mitsuba_scene(density, grid, camera, sun, settings, max_depth, spp, seed))
+    scene = mi.load_dict(mitsuba_scene(density, grid, camera, sun, settings, max_depth, spp, seed, sky, ground))
     image = mi.render(scene, spp=int(spp), seed=int(seed))
     return np.array(image, dtype=np.float32)[..., :3]
 

@@ -16,6 +16,7 @@ from cumuliform.validation import check
 
 VIEW_CHOICES = ("side", "above", "below")
 SHADING_CHOICES = ("physical", "paper")
+RENDERER_CHOICES = ("builtin", "mitsuba")
 LEAD_IN_STEPS = 20
 """With start_step = -1 an animation starts this many steps before the first condensation (empty sky before)."""
 
@@ -39,6 +40,13 @@ class RenderParams:
     shading: Literal["physical", "paper"] = "physical"
     """"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the paper's
     emission-absorption with primary scattering (docs/rendering.md)."""
+    renderer: Literal["builtin", "mitsuba"] = "builtin"
+    """"builtin": cumuliform's fast renderer (about a second a frame); "mitsuba": Mitsuba 3 path tracing with
+    full multiple scattering, sky and ground, for final-quality frames (minutes a frame)."""
+    mitsuba_spp: int = 64
+    """Samples per pixel of the mitsuba renderer."""
+    mitsuba_max_depth: int = 64
+    """Longest light path of the mitsuba renderer (2: single scattering)."""
     exposure: float = 2.0
     """Exposure multiplier before the tone map."""
     sun_elevation_deg: float = 40.0
@@ -60,7 +68,7 @@ class RenderParams:
 
     def __post_init__(self) -> None:
         for name, low in (("width", 16), ("height", 16), ("every_steps", 1), ("octaves", 1), ("fps", 1),
-                          ("max_voxels", 1000)):
+                          ("max_voxels", 1000), ("mitsuba_spp", 1), ("mitsuba_max_depth", 2)):
             value = getattr(self, name)
             check(isinstance(value, int) and value >= low, "render", name, value, f"a whole number >= {low}")
         for name in ("start_step", "end_step"):
@@ -68,6 +76,7 @@ class RenderParams:
             check(isinstance(value, int) and value >= -1, "render", name, value, "a step >= 0, or -1")
         check(self.view in VIEW_CHOICES, "render", "view", self.view, f"one of {VIEW_CHOICES}")
         check(self.shading in SHADING_CHOICES, "render", "shading", self.shading, f"one of {SHADING_CHOICES}")
+        check(self.renderer in RENDERER_CHOICES, "render", "renderer", self.renderer, f"one of {RENDERER_CHOICES}")
         for name in ("exposure", "sun_strength", "sky_strength"):
             value = getattr(self, name)
             check(math.isfinite(value) and value >= 0, "render", name, value, "a finite number >= 0")
