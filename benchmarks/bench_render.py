@@ -3,9 +3,9 @@
 Prints one JSON object. Goals (issue 4, 2-core machine): splat + render under 2 s per frame at 1280x720, and at
 least 10x faster than Mitsuba at equal error. The equal-error comparison runs in single scattering (the mode in
 which cumuliform's renderer is validated against Mitsuba, tests/test_render_mitsuba.py) at a reduced resolution
-(--mitsuba-resolution, default 160x90) so that a converged Mitsuba reference fits in minutes here: Mitsuba renders
-a high-spp reference, cumuliform's error against it is measured, then Mitsuba is timed at doubling sample counts
-until its own error (against an independent reference of the same spp) falls to cumuliform's.
+(--mitsuba-resolution, default 160x90) so that a Mitsuba reference fits in minutes here: the reference is two
+independent renders, both errors are measured against the noise-free reference (noise removed in quadrature),
+and Mitsuba is timed at doubling sample counts until its error falls to cumuliform's.
 
     python benchmarks/bench_render.py                  # --no-mitsuba to time cumuliform only
 """
@@ -22,7 +22,7 @@ import numpy as np
 
 from cumuliform import default_primitive
 from cumuliform.hybrid import HybridSimulation
-from cumuliform.render import Camera, RenderSettings, relative_rmse, render, tonemap_float
+from cumuliform.render import Camera, RenderSettings, render
 from cumuliform.scene import load_scene
 from cumuliform.volume import FrameBuffers, animation_grid, cloud_water_ceiling, frame_density
 
@@ -81,7 +81,12 @@ def main() -> int:
 
 
 def equal_error(density, grid, camera, sun, args) -> dict:
-    from cumuliform.render.mitsuba_reference import choose_variant, render_mitsuba
+    """Mitsuba's time to reach cumuliform's error, both measured against the noise-free reference.
+
+    The reference is two independent Mitsuba renders (``error_vs_reference``): their difference measures its own
+    noise, which is removed in quadrature (``corrected``), so a noisy reference does not inflate either error.
+    """
+    from cumuliform.render.mitsuba_reference import choose_variant, error_vs_reference, render_mitsuba
 
     width, height = (int(v) for v in args.mitsuba_resolution.split("x"))
     small = camera.with_size(width, height)
@@ -90,32 +95,33 @@ def equal_error(density, grid, camera, sun, args) -> dict:
     variant = choose_variant()
 
     def mitsuba(spp: int, seed: int) -> np.ndarray:
-        return tonemap_float(render_mitsuba(density, grid, small, sun, single, max_depth=2, spp=spp, seed=seed,
-                                            variant=variant), exposure)
+        return render_mitsuba(density, grid, small, sun, single, max_depth=2, spp=spp, seed=seed, variant=variant)
 
     started = time.perf_counter()
-    reference = mitsuba(args.reference_spp, 1)
+    halves = (mitsuba(args.reference_spp, 1), mitsuba(args.reference_spp, 2))
     reference_s = time.perf_counter() - started
     ours_s, ours = best_of(args.repeat, lambda: render(density, grid, small, sun, None, None, "physical", single))
-    ours_error = relative_rmse(tonemap_float(ours, exposure), reference)
+    ours_error = error_vs_reference(ours, halves, exposure)
+    target = ours_error["corrected"]
     ladder = []
     spp = 1
-    while spp <= args.reference_spp // 2:
+    while spp <= args.reference_spp:
         started = time.perf_counter()
         image = mitsuba(spp, 100 + spp)
         seconds = time.perf_counter() - started
-        error = relative_rmse(image, reference)
-        ladder.append({"spp": spp, "seconds": round(seconds, 3), "relative_rmse": round(error, 4)})
-        if error <= ours_error:
+        error = error_vs_reference(image, halves, exposure)["corrected"]
+        ladder.append({"spp": spp, "seconds": round(seconds, 3), "corrected_relative_rmse": round(error, 4)})
+        if error <= target:
             break
         spp *= 2
-    reached = next((row for row in ladder if row["relative_rmse"] <= ours_error), None)
-    mitsuba_s = reached["seconds"] if reached else reference_s
-    return {"variant": variant, "resolution": [width, height], "reference_spp": args.reference_spp,
-            "reference_s": round(reference_s, 2), "cumuliform_s": round(ours_s, 4),
-            "cumuliform_relative_rmse": round(ours_error, 4), "ladder": ladder,
-            "mitsuba_s_at_equal_error": round(mitsuba_s, 3), "reached_equal_error": reached is not None,
-            "speedup": round(mitsuba_s / ours_s, 1)}
+    reached = next((row for row in ladder if row["corrected_relative_rmse"] <= target), None)
+    mitsuba_s = reached["seconds"] if reached else ladder[-1]["seconds"]
+    return {"variant": variant, "resolution": [width, height], "reference_spp": 2 * args.reference_spp,
+            "reference_s": round(reference_s, 2), "reference_noise": round(ours_error["noise"], 4),
+            "cumuliform_s": round(ours_s, 4), "cumuliform_error": {k: round(v, 4) for k, v in ours_error.items()},
+            "ladder": ladder, "mitsuba_s_at_equal_error": round(mitsuba_s, 3),
+            "reached_equal_error": reached is not None,
+            "speedup": round(mitsuba_s / ours_s, 1), "speedup_is_a_lower_bound": reached is None}
 
 
 if __name__ == "__main__":
