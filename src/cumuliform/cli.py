@@ -218,6 +218,17 @@ def _int_at_least(minimum: int):
     return parse
 
 
+def _scene_command(commands, name: str, handler, help_text: str, description: str) -> argparse.ArgumentParser:
+    """A subcommand that runs one scene: PRESET_OR_FILE, --out DIR (default out/NAME), --quiet."""
+    command = commands.add_parser(name, help=help_text, description=description)
+    command.add_argument("scene", metavar="PRESET_OR_FILE",
+                         help="a preset name (see 'cumuliform presets') or a .toml file")
+    command.add_argument("--out", default=f"out/{name}", help=f"output directory (default: out/{name})")
+    command.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    command.set_defaults(handler=handler)
+    return command
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cumuliform", description=__doc__)
     parser.add_argument("--version", action="version", version=f"cumuliform {__version__}")
@@ -239,23 +250,15 @@ def build_parser() -> argparse.ArgumentParser:
     presets.add_argument("name", nargs="?", help="print this preset's scene file (TOML) instead")
     presets.set_defaults(handler=_presets_command)
 
-    simulate = commands.add_parser(
-        "simulate", help="run the hybrid simulation of a scene without rendering",
-        description="Run the hybrid simulation (density map, rising vapour, recursive mapping) of a preset or a "
-                    "scene file, evaluate the cloud particles of every step, and write stats.json, "
-                    "density_map.png and counts.png to --out.")
-    simulate.add_argument("scene", metavar="PRESET_OR_FILE", help="a preset name (see 'cumuliform presets') or a .toml file")
-    simulate.add_argument("--out", default="out/simulate", help="output directory (default: out/simulate)")
-    simulate.add_argument("--quiet", action="store_true", help="no progress bars or summary")
-    simulate.set_defaults(handler=_simulate_command)
-
-    run = commands.add_parser(
-        "run", help="the main job: simulate a scene and render its animation",
-        description="Simulate a preset or scene file and render its animation: frames/*.png, animation.mp4, "
-                    "animation.gif, contact_sheet.png, stats.json (with render timings), density_map.png and "
-                    "counts.png in --out. A rerun of the same command keeps the frames already rendered.")
-    run.add_argument("scene", metavar="PRESET_OR_FILE", help="a preset name (see 'cumuliform presets') or a .toml file")
-    run.add_argument("--out", default="out/run", help="output directory (default: out/run)")
+    _scene_command(
+        commands, "simulate", _simulate_command, "run the hybrid simulation of a scene without rendering",
+        "Run the hybrid simulation (density map, rising vapour, recursive mapping) of a preset or a scene file, "
+        "evaluate the cloud particles of every step, and write stats.json, density_map.png and counts.png to --out.")
+    run = _scene_command(
+        commands, "run", _run_command, "the main job: simulate a scene and render its animation",
+        "Simulate a preset or scene file and render its animation: frames/*.png, animation.mp4, animation.gif, "
+        "contact_sheet.png, stats.json (with render timings), density_map.png and counts.png in --out. A rerun "
+        "of the same command keeps the frames already rendered.")
     run.add_argument("--resolution", metavar="WxH", help="image size, e.g. 1280x720 (default: [render] width x height)")
     run.add_argument("--every", type=_int_at_least(1), metavar="N", help="render every N-th step")
     run.add_argument("--frames", metavar="START:END", help="steps to render: START:END, START:, :END or one STEP")
@@ -273,8 +276,6 @@ def build_parser() -> argparse.ArgumentParser:
                      help="extra OpenVDB grids beside density: level (mean recursion level), temperature (K)")
     run.add_argument("--overwrite", action="store_true", help="redo frames and exports already on disk")
     run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
-    run.add_argument("--quiet", action="store_true", help="no progress bars or summary")
-    run.set_defaults(handler=_run_command)
     return parser
 
 
