@@ -108,3 +108,20 @@ def test_mitsuba_renderer_makes_final_frames_of_the_same_scene(tmp_path, cached_
     # same camera, sun, sky and ground: the pictures agree on average (the path tracer is noisy at 4 spp)
     assert abs(a.mean() - b.mean()) < 0.15 * a.mean()
     assert json.loads((traced / "stats.json").read_text())["render"]["renderer"] == "mitsuba"
+
+
+def test_a_run_that_cannot_fit_its_memory_budget_is_refused_before_rendering(tmp_path, cached_default_primitive):
+    out = tmp_path / "tight"
+    run = subprocess.run([sys.executable, "-m", "cumuliform.cli", "run", "fig6", "--out", str(out),
+                          "--max-memory", "5M", *FAST], capture_output=True, text=True)
+    assert run.returncode == 2
+    line = run.stderr.strip().splitlines()
+    assert len(line) == 1 and "MiB" in line[0] and "5 MiB allowed" in line[0] and "max_voxels" in line[0]
+    assert not (out / "frames").exists()
+    # the same run within a generous budget goes ahead and reports its estimate
+    assert main(["run", "fig6", "--out", str(out), "--max-memory", "4G", "--frames", "491", *FAST]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    estimate = stats["memory_estimate_bytes"]
+    assert estimate["total"] == sum(v for k, v in estimate.items() if k != "total")
+    # copies only grow, so the busiest step is the last: 12 B of positions + 4 B of water per particle
+    assert estimate["particle_buffers"] == 16 * stats["cloud_particles"]

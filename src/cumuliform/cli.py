@@ -175,7 +175,7 @@ def _render_overrides(args: argparse.Namespace, params):
 
 
 def _run_command(args: argparse.Namespace) -> None:
-    from cumuliform.run import VDB_GRIDS, check_exports, run_scene
+    from cumuliform.run import VDB_GRIDS, MemoryBudgetError, check_exports, run_scene
 
     try:
         scene = load_scene(args.scene)
@@ -189,9 +189,14 @@ def _run_command(args: argparse.Namespace) -> None:
     vdb_grids = ["density", *[g.strip() for g in (args.vdb_grids or "").split(",") if g.strip() and g != "density"]]
     if any(g not in VDB_GRIDS for g in vdb_grids):
         raise CommandError(f"--vdb-grids {args.vdb_grids!r}: expected a comma list of {', '.join(VDB_GRIDS)}")
+    max_memory = _parse_bytes(args.max_memory) if args.max_memory else None
     with _PhaseBars(args.quiet) as progress:
-        outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, exports=exports,
-                            half_vdb=args.half, vdb_grids=vdb_grids, overwrite=args.overwrite, progress=progress)
+        try:
+            outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, exports=exports,
+                                half_vdb=args.half, vdb_grids=vdb_grids, overwrite=args.overwrite,
+                                progress=progress, max_memory=max_memory)
+        except MemoryBudgetError as error:
+            raise CommandError(str(error)) from None
     if not args.quiet:
         stats = outputs.stats
         r = stats["render"]
@@ -199,6 +204,20 @@ def _run_command(args: argparse.Namespace) -> None:
               f"{r['frames']} frames ({r['rendered_now']} rendered now, {r['resumed']} kept from an earlier run)")
         print(f"wrote {outputs.video}, {outputs.contact_sheet}, {Path(args.out) / 'frames'}/, "
               f"{Path(args.out) / 'stats.json'}")
+
+
+def _parse_bytes(text: str) -> int:
+    """'512M', '8G', '1.5GiB' or a plain number of bytes."""
+    units = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+    cleaned = text.strip().upper().removesuffix("IB").removesuffix("B")
+    number, unit = (cleaned[:-1], cleaned[-1]) if cleaned[-1:] in units and cleaned[-1:] != "" else (cleaned, "")
+    try:
+        value = float(number) * units[unit]
+    except (ValueError, KeyError):
+        raise CommandError(f"--max-memory {text!r}: expected a size such as 512M, 8G or 1.5GiB") from None
+    if value <= 0:
+        raise CommandError(f"--max-memory {text!r}: expected a positive size")
+    return int(value)
 
 
 def _ensure_dir(path: Path) -> Path:
@@ -276,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="extra OpenVDB grids beside density: level (mean recursion level), temperature (K)")
     run.add_argument("--overwrite", action="store_true", help="redo frames and exports already on disk")
     run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    run.add_argument("--max-memory", metavar="SIZE",
+                     help="refuse, before rendering, a run estimated to need more memory than this (e.g. 2G)")
     return parser
 
 

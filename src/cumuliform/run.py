@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 
 from cumuliform import __version__
@@ -93,16 +94,45 @@ def _prepare_frames_dir(out: Path, fingerprint: str) -> None:
     stamp.write_text(fingerprint + "\n")
 
 
+class MemoryBudgetError(ValueError):
+    """A run that would not fit the memory it may use: refused before any frame is computed."""
+
+
+def memory_estimate(sim: HybridSimulation, grid, params: RenderParams, threads: int,
+                    exports: list[str]) -> dict[str, int]:
+    """Bytes one process needs to render the animation, by item: the frame buffers (12 B positions + 4 B water
+    per particle of the busiest step), the density grid and the splat's private grids (4 B per voxel each), the
+    image (linear RGB float32 plus its tone-mapped copy), and what the run already holds (vapour record,
+    genealogy, the primitive's memory-mapped frames). USD export keeps every frame's particles until the end."""
+    particles = sim.mapper.max_count()
+    voxels = int(np.prod(grid.shape))
+    items = {
+        "particle_buffers": 16 * particles,
+        "density_grids": 4 * voxels * (threads + 2),
+        "image": params.width * params.height * 3 * (4 + 8),
+        "simulation": int(sim.record.nbytes + sim.genealogy.nbytes + sim.primitive.positions.nbytes
+                          + sim.primitive.cloud_water.nbytes),
+    }
+    if "vdb" in exports:
+        items["vdb_writer"] = 8 * voxels
+    if "usd" in exports:
+        frames = len(params.steps(sim.steps, sim.record.first_condensation_step))
+        items["usd_frames"] = 25 * int(sim.genealogy.cloud_counts.sum(axis=1).max(initial=0)) * frames
+    items["total"] = sum(items.values())
+    return items
+
+
 def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = None, exr: bool = False,
               gif: bool = True, exports: tuple[str, ...] | list[str] = (), half_vdb: bool = False,
               vdb_grids: tuple[str, ...] | list[str] = ("density",),
               overwrite: bool = False, threads: int | None = None, progress: Progress | None = None,
-              simulation: HybridSimulation | None = None) -> RunOutputs:
+              simulation: HybridSimulation | None = None, max_memory: int | None = None) -> RunOutputs:
     """Simulate ``scene`` and render its animation into ``out`` (frames/, animation.mp4, animation.gif,
     contact_sheet.png, stats.json, density_map.png, counts.png, and exports/ for ``exports``).
 
     ``params`` overrides the scene's [render]. Files already complete on disk (every write is atomic) are kept
-    unless ``overwrite``; so a killed run resumes where it stopped.
+    unless ``overwrite``; so a killed run resumes where it stopped. ``max_memory`` (bytes): refuse, before
+    rendering anything, a run whose ``memory_estimate`` exceeds it.
     """
     out = Path(out)
     params = params or scene.render
@@ -113,11 +143,17 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     out.mkdir(parents=True, exist_ok=True)
     sim = simulation or HybridSimulation.build(scene, progress=progress)
     steps = params.steps(sim.steps, sim.record.first_condensation_step)
-    _prepare_frames_dir(out, _fingerprint(scene, params))
-
     started = time.perf_counter()
     grid = animation_grid(sim, steps, max_voxels=params.max_voxels)
     sim.timings_s["grid"] = time.perf_counter() - started
+    estimate = memory_estimate(sim, grid, params, threads or numba.get_num_threads(), exports)
+    if max_memory is not None and estimate["total"] > max_memory:
+        largest = max((k for k in estimate if k != "total"), key=estimate.get)
+        raise MemoryBudgetError(
+            f"this run needs about {estimate['total'] / 2**20:,.0f} MiB (most for {largest}: "
+            f"{estimate[largest] / 2**20:,.0f} MiB), more than the {max_memory / 2**20:,.0f} MiB allowed; lower "
+            f"[render] max_voxels or the resolution, render fewer steps, or drop the usd export")
+    _prepare_frames_dir(out, _fingerprint(scene, params))
     camera = params.camera(grid)
     sun, sky, ground = params.lights()
     settings = params.settings(threads)
@@ -190,6 +226,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     stats["timings_s"]["splat"] = splat_s
     stats["timings_s"]["render"] = render_s
     stats["timings_s"]["exports"] = export_s
+    stats["memory_estimate_bytes"] = estimate
     stats["exports"] = {kind: _export_bytes(out, kind) for kind in exports}
     save_json(stats, out / "stats.json")
     return RunOutputs(paths, steps, video, animated, sheet, stats)
