@@ -31,7 +31,7 @@ from cumuliform.render.params import RenderParams
 from cumuliform.report import run_stats, save_counts_plot
 from cumuliform.scene import Scene
 from cumuliform.volume import (FrameBuffers, animation_grid, cloud_water_ceiling, frame_density, particle_weights,
-                               weighted_mean)
+                               splat, weighted_mean)
 
 Progress = Callable[[str, int, int], None]
 """progress(phase, done, total) for "primitive", "genealogy" and "render"."""
@@ -163,6 +163,8 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     splat_s, render_s, export_s, rendered = 0.0, 0.0, 0.0, 0
     per_frame_exports = [k for k in exports if k != "usd"]
     usd_frames: list[tuple[float, dict[str, np.ndarray]]] = []
+    # a finished USD file is kept like every other output: then its frames need not be gathered again
+    collect_usd = "usd" in exports and (overwrite or not export_path(out, "usd").exists())
     paths = []
     for i, step in enumerate(steps):
         path = frame_path(out, step)
@@ -184,21 +186,21 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
             rendered += 1
         t2 = time.perf_counter()
         if "vdb" in wanted:
-            write_vdb(wanted["vdb"], _vdb_grids(sim, step, grid, density, vdb_grids, threads), transform=grid,
+            write_vdb(wanted["vdb"], _vdb_grids(sim, step, grid, density, vdb_grids, threads, buffers), transform=grid,
                       half=half_vdb, metadata={"scene": scene.name, "step": int(step)})
-        if "ply" in wanted or "npz" in wanted or "usd" in exports:
+        if "ply" in wanted or "npz" in wanted or collect_usd:
             frame = sim.cloud_particles(step, out=buffers.positions)
             attributes = particle_attributes(sim, frame, sim.mapper.cloud_water(frame, out=buffers.water))
             if "ply" in wanted:
                 write_ply(wanted["ply"], attributes, comments=(f"cumuliform scene {scene.name}, step {step}",))
             if "npz" in wanted:
                 write_npz(wanted["npz"], attributes)
-            if "usd" in exports:
+            if collect_usd:
                 usd_frames.append((float(step), {k: np.array(v) for k, v in attributes.items()}))
         export_s += time.perf_counter() - t2
         if progress is not None:
             progress("render", i + 1, len(steps))
-    if usd_frames and (overwrite or not export_path(out, "usd").exists()):
+    if usd_frames:
         write_usd_points(export_path(out, "usd"), usd_frames, fps=params.fps)
     del usd_frames
 
@@ -242,16 +244,19 @@ def _render_frame(params: RenderParams, density, grid, camera, sun, sky, ground,
     return render(density, grid, camera, sun, sky, ground, params.shading, settings)
 
 
-def _vdb_grids(sim: HybridSimulation, step: int, grid, density: np.ndarray, names, threads) -> dict[str, np.ndarray]:
+def _vdb_grids(sim: HybridSimulation, step: int, grid, density: np.ndarray, names, threads,
+               buffers: FrameBuffers) -> dict[str, np.ndarray]:
     grids = {"density": density}
     if len(names) > 1:
-        frame = sim.cloud_particles(step)
+        frame = sim.cloud_particles(step, out=buffers.positions)
         weights = particle_weights(sim, frame)
+        total = splat(frame.positions, weights, grid, threads)  # the weights' splat, shared by the extra grids
         if "level" in names:
-            grids["level"] = weighted_mean(frame.positions, weights, frame.level.astype(np.float32), grid, threads)
+            grids["level"] = weighted_mean(frame.positions, weights, frame.level.astype(np.float32), grid, threads,
+                                           total=total)
         if "temperature" in names:
             grids["temperature"] = weighted_mean(frame.positions, weights, sim.mapper.temperature(frame), grid,
-                                                 threads)
+                                                 threads, total=total)
     return grids
 
 

@@ -304,10 +304,13 @@ def splat(positions: np.ndarray, weights: np.ndarray, grid: GridSpec, threads: i
 
 
 def weighted_mean(positions: np.ndarray, weights: np.ndarray, values: np.ndarray, grid: GridSpec,
-                  threads: int | None = None, workspace: SplatWorkspace | None = None) -> np.ndarray:
+                  threads: int | None = None, workspace: SplatWorkspace | None = None,
+                  total: np.ndarray | None = None) -> np.ndarray:
     """Per voxel, the weight-averaged value of the particles splatted there, 0 where no weight fell: e.g. the
-    mean recursion level or temperature of a voxel's cloud, for extra grids beside the density."""
-    total = splat(positions, weights, grid, threads, workspace=workspace)
+    mean recursion level or temperature of a voxel's cloud, for extra grids beside the density. ``total``: the
+    splat of ``weights`` when the caller already has it (several means of one frame share it)."""
+    if total is None:
+        total = splat(positions, weights, grid, threads, workspace=workspace)
     product = splat(positions, (weights * values).astype(np.float32), grid, threads, workspace=workspace)
     return np.divide(product, total, out=np.zeros_like(total), where=total > 0)
 
