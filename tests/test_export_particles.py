@@ -2,6 +2,8 @@
 
 import importlib.util
 
+import os
+
 import numpy as np
 import plyfile
 import pytest
@@ -230,8 +232,8 @@ def _torn_ply(self, stream):
     raise OSError("disk full")
 
 
-def _torn_npz(file, **arrays):
-    file.write(b"PK\x03\x04 partial")
+def _torn_npz(stream, array, **options):
+    stream.write(b"\x93NUMPY partial")
     raise OSError("disk full")
 
 
@@ -241,7 +243,7 @@ def test_failure_mid_write_leaves_no_file_and_no_temp(tmp_path, monkeypatch, kin
     if kind == "ply":
         monkeypatch.setattr(plyfile.PlyData, "write", _torn_ply)
     else:
-        monkeypatch.setattr(np, "savez_compressed" if kind == "npz_compressed" else "savez", _torn_npz)
+        monkeypatch.setattr(np.lib.format, "write_array", _torn_npz)
     with pytest.raises(OSError, match="disk full"):
         write(tmp_path / "frame.out", synthetic())
     assert listing(tmp_path) == []
@@ -256,12 +258,23 @@ def test_failure_mid_write_keeps_the_earlier_good_file(tmp_path, monkeypatch, ki
     if kind == "ply":
         monkeypatch.setattr(plyfile.PlyData, "write", _torn_ply)
     else:
-        monkeypatch.setattr(np, "savez", _torn_npz)
+        monkeypatch.setattr(np.lib.format, "write_array", _torn_npz)
     with pytest.raises(OSError):
         write(path, synthetic(4, seed=2))
     monkeypatch.undo()
     assert listing(tmp_path) == [path.name]
     assert_same(read(path), earlier)
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_npz_has_the_same_bytes_every_time_and_numpy_reads_it(tmp_path, compressed):
+    first, second = tmp_path / "a.npz", tmp_path / "b.npz"
+    write_npz(first, synthetic(), compressed=compressed)
+    os.utime(tmp_path, (0, 0))  # another moment: np.savez would date its members differently
+    write_npz(second, synthetic(), compressed=compressed)
+    assert first.read_bytes() == second.read_bytes()
+    with np.load(first) as archive:
+        assert_same({name: archive[name] for name in archive.files}, synthetic())
 
 
 def test_invalid_attributes_write_nothing(tmp_path):

@@ -47,17 +47,38 @@ def test_run_writes_frames_video_sheet_stats_and_exports(fig6_run):
     assert stats["exports"]["vdb"]["files"] == len(steps)
 
 
-def test_rerun_keeps_finished_frames_and_a_changed_scene_renders_again(fig6_run):
+def test_rerun_keeps_finished_frames_and_redoes_missing_or_damaged_ones(fig6_run, capsys):
     out = fig6_run
     before = (out / "frames" / "frame_00491.png").stat().st_mtime_ns
     assert main(["run", "fig6", "--out", str(out), "--export", "vdb,ply", *FAST]) == 0
     stats = json.loads((out / "stats.json").read_text())
     assert stats["render"]["rendered_now"] == 0 and stats["render"]["resumed"] == stats["render"]["frames"]
     assert (out / "frames" / "frame_00491.png").stat().st_mtime_ns == before
-    # another view is another animation: the old frames are not reused
-    assert main(["run", "fig6", "--out", str(out), "--view", "above", *FAST]) == 0
+    # a damaged picture, a lost one and a truncated export are computed again, and only they
+    manifest = json.loads((out / "manifest.json").read_text())["files"]
+    good = {name: (out / name).read_bytes() for name in manifest}
+    damaged = out / "frames" / "frame_00413.png"
+    damaged.write_bytes(damaged.read_bytes()[:-1] + b"\0")
+    (out / "frames" / "frame_00373.png").unlink()
+    vdb = out / "exports" / "density_00453.vdb"
+    vdb.write_bytes(vdb.read_bytes()[:100])
+    kept = (out / "frames" / "frame_00333.png").stat().st_mtime_ns
+    assert main(["run", "fig6", "--out", str(out), "--export", "vdb,ply", *FAST]) == 0
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["render"]["rendered_now"] == 2
+    assert (out / "frames" / "frame_00333.png").stat().st_mtime_ns == kept
+    assert {name: (out / name).read_bytes() for name in manifest} == good
+    # another view is another animation: refused in one line, nothing touched; --overwrite replaces it
+    capsys.readouterr()
+    assert main(["run", "fig6", "--out", str(out), "--view", "above", *FAST]) == 2
+    error = capsys.readouterr().err
+    assert len(error.strip().splitlines()) == 1 and "view 'side' -> 'above'" in error and "--overwrite" in error
+    assert {name: (out / name).read_bytes() for name in manifest} == good
+    assert main(["run", "fig6", "--out", str(out), "--view", "above", "--overwrite", *FAST]) == 0
     stats = json.loads((out / "stats.json").read_text())
     assert stats["render"]["rendered_now"] == stats["render"]["frames"]
+    assert not list((out / "exports").glob("*.vdb"))  # the old run's exports went with it
+    assert json.loads((out / "manifest.json").read_text())["made_from"]["render"]["view"] == "above"
 
 
 def test_a_single_frame_and_bad_options(tmp_path, cached_default_primitive):
@@ -116,12 +137,19 @@ def test_a_run_that_cannot_fit_its_memory_budget_is_refused_before_rendering(tmp
                           "--max-memory", "5M", *FAST], capture_output=True, text=True)
     assert run.returncode == 2
     line = run.stderr.strip().splitlines()
-    assert len(line) == 1 and "MiB" in line[0] and "5 MiB allowed" in line[0] and "max_voxels" in line[0]
+    assert len(line) == 1 and "this process needs about" in line[0] and "--max-memory (5 MiB)" in line[0]
+    assert "max_voxels" in line[0]
     assert not (out / "frames").exists()
+    # with local workers each one holds a copy of the simulation: refused before the cluster starts
+    run = subprocess.run([sys.executable, "-m", "cumuliform.cli", "run", "fig6", "--out", str(out),
+                          "--max-memory", "5M", "--workers", "2", *FAST], capture_output=True, text=True)
+    line = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(line) == 1
+    assert "each worker needs about" in line[0] and "use fewer --workers" in line[0]
     # the same run within a generous budget goes ahead and reports its estimate
     assert main(["run", "fig6", "--out", str(out), "--max-memory", "4G", "--frames", "491", *FAST]) == 0
     stats = json.loads((out / "stats.json").read_text())
-    estimate = stats["memory_estimate_bytes"]
+    estimate = stats["memory_estimate_bytes"]["driver"]  # a serial run: frames computed in this process
     assert estimate["total"] == sum(v for k, v in estimate.items() if k != "total")
     # copies only grow, so the busiest step is the last: 12 B of positions + 4 B of water per particle
     assert estimate["particle_buffers"] == 16 * stats["cloud_particles"]

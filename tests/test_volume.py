@@ -179,18 +179,19 @@ def test_result_does_not_depend_on_the_thread_count():
         three = splat(positions, weights, GRID, threads=3)  # more private grids than Numba threads: fine
     finally:
         numba.set_num_threads(before)
-    # the same chunking gives the same bytes however many threads Numba really runs
-    np.testing.assert_array_equal(two.density, two_on_one_thread)
-    # other chunkings sum each voxel's ~240 float32 terms in another order: a few float32 ulps apart
-    for other in (two.density, three):
-        np.testing.assert_allclose(other, one.density, rtol=1e-5, atol=1e-6 * one.density.max())
+    # fixed-point sums have no order: every chunking and thread count gives the same bytes
+    for other in (two.density, two_on_one_thread, three):
+        np.testing.assert_array_equal(other, one.density)
+    # and the particles' order does not matter either (a float sum would differ in its last bits)
+    order = np.random.default_rng(4).permutation(len(positions))
+    np.testing.assert_array_equal(splat(positions[order], weights[order], GRID, threads=2), one.density)
     assert two.deposited == pytest.approx(one.deposited, rel=1e-12) and two.lost == pytest.approx(one.lost, rel=1e-9)
 
 
 def test_parallel_splat_loses_no_update_when_every_particle_hits_one_voxel():
     grid = GridSpec((0.0, 0.0, 0.0), 1.0, (4, 4, 4))  # 1 m voxels: density == deposited weight
     centre = [grid.voxel_centres(a)[1] for a in "xyz"]
-    n = 1_000_000  # ones add exactly in float32 up to 2**24 per private grid
+    n = 1_000_000  # the whole weight in one voxel: the largest sum the fixed point must hold
     positions = np.tile(np.array(centre, np.float32), (n, 1))
     weights = np.ones(n, np.float32)
     for threads in (1, 2, 4):

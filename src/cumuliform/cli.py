@@ -175,6 +175,8 @@ def _render_overrides(args: argparse.Namespace, params):
 
 
 def _run_command(args: argparse.Namespace) -> None:
+    from cumuliform.cluster import ClusterError, ClusterOptions
+    from cumuliform.outputs import OutputFolderError
     from cumuliform.run import VDB_GRIDS, MemoryBudgetError, check_exports, run_scene
 
     try:
@@ -190,12 +192,19 @@ def _run_command(args: argparse.Namespace) -> None:
     if any(g not in VDB_GRIDS for g in vdb_grids):
         raise CommandError(f"--vdb-grids {args.vdb_grids!r}: expected a comma list of {', '.join(VDB_GRIDS)}")
     max_memory = _parse_bytes(args.max_memory) if args.max_memory else None
+    if args.workers and args.scheduler:
+        raise CommandError("--workers and --scheduler: choose one (local workers, or an existing Dask cluster)")
+    if args.threads_per_worker and not (args.workers or args.scheduler):
+        raise CommandError("--threads-per-worker needs --workers or --scheduler")
+    cluster = (ClusterOptions(workers=args.workers, scheduler=args.scheduler,
+                              threads_per_worker=args.threads_per_worker)
+               if args.workers or args.scheduler else None)
     with _PhaseBars(args.quiet) as progress:
         try:
             outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, exports=exports,
                                 half_vdb=args.half, vdb_grids=vdb_grids, overwrite=args.overwrite,
-                                progress=progress, max_memory=max_memory)
-        except MemoryBudgetError as error:
+                                progress=progress, max_memory=max_memory, cluster=cluster)
+        except (MemoryBudgetError, OutputFolderError, ClusterError) as error:
             raise CommandError(str(error)) from None
     if not args.quiet:
         stats = outputs.stats
@@ -277,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
         commands, "run", _run_command, "the main job: simulate a scene and render its animation",
         "Simulate a preset or scene file and render its animation: frames/*.png, animation.mp4, animation.gif, "
         "contact_sheet.png, stats.json (with render timings), density_map.png and counts.png in --out. A rerun "
-        "of the same command keeps the frames already rendered.")
+        "of the same command keeps the frames already rendered (manifest.json lists them with checksums).")
     run.add_argument("--resolution", metavar="WxH", help="image size, e.g. 1280x720 (default: [render] width x height)")
     run.add_argument("--every", type=_int_at_least(1), metavar="N", help="render every N-th step")
     run.add_argument("--frames", metavar="START:END", help="steps to render: START:END, START:, :END or one STEP")
@@ -296,7 +305,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--overwrite", action="store_true", help="redo frames and exports already on disk")
     run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
     run.add_argument("--max-memory", metavar="SIZE",
-                     help="refuse, before rendering, a run estimated to need more memory than this (e.g. 2G)")
+                     help="refuse, before rendering, a run whose processes (each worker, and this one) are estimated "
+                          "to need more memory than this (e.g. 2G)")
+    run.add_argument("--workers", type=_int_at_least(1), metavar="N",
+                     help="compute frames on a local Dask cluster of N worker processes")
+    run.add_argument("--scheduler", metavar="ADDRESS",
+                     help="compute frames on an existing Dask cluster, e.g. tcp://10.0.0.5:8786 (docs/cluster.md)")
+    run.add_argument("--threads-per-worker", type=_int_at_least(1), metavar="N",
+                     help="Numba threads per Dask worker (default: the cores divided among local workers; on an "
+                          "existing cluster, each worker's cores)")
     return parser
 
 

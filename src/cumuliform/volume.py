@@ -23,7 +23,9 @@ Public API::
 Kernel facts from docs (DESIGN.md, "Kernels"): one private grid per thread and a parallel reduction, because a
 parallel splat without synchronisation loses updates (Numba has no CPU atomic add); the thread count is an
 argument of the cached kernels, because ``numba.get_num_threads()`` inside a ``cache=True`` function disables the
-cache.
+cache. The private grids add 64-bit fixed-point integers, not floats: integer sums do not depend on their order,
+so a frame has the same bytes on any machine, with any number of threads or private grids (a frame rendered by
+a Dask worker equals the serial run's, and a run resumed elsewhere matches the frames it kept).
 """
 
 from __future__ import annotations
@@ -225,14 +227,22 @@ class SplatResult(NamedTuple):
     lost: float
 
 
+SPLAT_GRID_BYTES = 8
+"""Bytes per voxel of each private grid (int64 fixed point)."""
+
+FIXED_POINT_BITS = 61
+"""Every splat scales its weights by a power of two that brings their absolute sum under 2**61: no voxel's int64
+sum can overflow, and the quantum is 2**-61 of the frame's total weight (float32 keeps 2**-24 of a voxel)."""
+
+
 class SplatWorkspace:
     """The private grids of ``threads`` threads for grids of ``n_voxels`` voxels, kept zero between splats (the
     reduction zeroes what it has read), so that a sequence of frames touches warm memory instead of asking the
     system for fresh zeroed pages every time (measured: the first touch of fresh grids cost as much as the splat
-    itself). Holds ``threads x n_voxels x 4`` bytes; not for use by two splats at once."""
+    itself). Holds ``threads x n_voxels x SPLAT_GRID_BYTES`` bytes; not for use by two splats at once."""
 
     def __init__(self, threads: int, n_voxels: int) -> None:
-        self.grids = np.zeros((int(threads), int(n_voxels)), np.float32)
+        self.grids = np.zeros((int(threads), int(n_voxels)), np.int64)
 
     @property
     def threads(self) -> int:
@@ -258,14 +268,14 @@ def splat_with_loss(positions: np.ndarray, weights: np.ndarray, grid: GridSpec, 
     positions: (n, 3) world x, y, z in metres (cast to float32, like ``CloudFrame.positions``).
     weights:   (n,) the quantity to deposit (cast to float32).
     threads:   private grids and parallel chunks; None: the workspace's count, else ``numba.get_num_threads()``.
-               The result depends on this number only (not on how many threads Numba actually runs), bytewise:
-               chunk t of the particles always goes into grid t, and the grids are summed in order. Different
-               counts sum in different orders: equal within float32 rounding.
+               The density does not depend on it, nor on how many threads Numba runs, bytewise: each deposit is
+               rounded to a fixed-point integer (``FIXED_POINT_BITS``) and integer sums have no order.
     out:       an optional float32 array of grid.shape (or grid.n_voxels) to write the density into (fully
                overwritten; it need not be zero).
     workspace: optional reusable private grids (``SplatWorkspace(threads, grid.n_voxels)``); without one they are
-               allocated for this call (``threads`` grids of 4 bytes per voxel, besides the output).
-    The arithmetic of each particle is float64; grids accumulate float32; the two totals are float64.
+               allocated for this call (``threads`` grids of 8 bytes per voxel, besides the output).
+    The arithmetic of each particle is float64; grids accumulate int64; the two totals are float64 (their last
+    bits depend on ``threads``).
     """
     positions = np.ascontiguousarray(positions, dtype=np.float32)
     weights = np.ascontiguousarray(weights, dtype=np.float32).reshape(-1)
@@ -273,6 +283,7 @@ def splat_with_loss(positions: np.ndarray, weights: np.ndarray, grid: GridSpec, 
         raise ValueError(f"positions must have shape (n, 3), not {positions.shape}")
     if weights.shape[0] != positions.shape[0]:
         raise ValueError(f"weights has {weights.shape[0]} values for {positions.shape[0]} positions")
+    scale = _fixed_point_scale(weights)
     if threads is None:
         threads = workspace.threads if workspace is not None else numba.get_num_threads()
     threads = int(threads)
@@ -291,9 +302,9 @@ def splat_with_loss(positions: np.ndarray, weights: np.ndarray, grid: GridSpec, 
     deposited = np.zeros(threads, np.float64)
     lost = np.zeros(threads, np.float64)
     ox, oy, oz = grid.origin.tolist()
-    _splat_private(positions, weights, ox, oy, oz, 1.0 / grid.voxel_size, nx, ny, nz, workspace.grids,
+    _splat_private(positions, weights, scale, ox, oy, oz, 1.0 / grid.voxel_size, nx, ny, nz, workspace.grids,
                    deposited, lost)
-    _reduce_private(workspace.grids, np.float32(1.0 / grid.voxel_volume), out.reshape(-1))
+    _reduce_private(workspace.grids, 1.0 / (scale * grid.voxel_volume), out.reshape(-1))
     return SplatResult(out.reshape(grid.shape), float(deposited.sum()), float(lost.sum()))
 
 
@@ -315,10 +326,25 @@ def weighted_mean(positions: np.ndarray, weights: np.ndarray, values: np.ndarray
     return np.divide(product, total, out=np.zeros_like(total), where=total > 0)
 
 
+def _fixed_point_scale(weights: np.ndarray) -> float:
+    """The power of two that maps the weights to fixed point: their absolute sum times it is below
+    2**FIXED_POINT_BITS (so also every voxel's sum, plus at most half a unit of rounding per deposit)."""
+    total = float(np.abs(weights).sum(dtype=np.float64))
+    if not math.isfinite(total):
+        raise ValueError("weights must be finite numbers")
+    return math.ldexp(1.0, FIXED_POINT_BITS - math.frexp(total)[1]) if total > 0 else 1.0
+
+
+@njit(cache=True, inline="always")
+def _fixed(value):
+    return np.int64(math.floor(value + 0.5))
+
+
 @njit(cache=True, parallel=True)
-def _splat_private(positions, weights, ox, oy, oz, inv_size, nx, ny, nz, grids, deposited, lost):
-    """Chunk t of the particles -> the flat grid ``grids[t]``: no two threads ever write one grid, so no update
-    is lost. Adds the weights deposited and lost by chunk t to ``deposited[t]`` and ``lost[t]``. Not fastmath:
+def _splat_private(positions, weights, scale, ox, oy, oz, inv_size, nx, ny, nz, grids, deposited, lost):
+    """Chunk t of the particles -> the flat int64 grid ``grids[t]`` (weights times ``scale``, rounded): no two
+    threads ever write one grid, so no update is lost. Adds the weights deposited and lost by chunk t to
+    ``deposited[t]`` and ``lost[t]``. Not fastmath:
     reassociating the coordinate arithmetic would move particles that sit exactly on a voxel centre or face off
     it (and the result away from the NumPy reference); the kernel is bound by memory, not arithmetic."""
     threads = grids.shape[0]
@@ -361,16 +387,16 @@ def _splat_private(positions, weights, ox, oy, oz, inv_size, nx, ny, nz, grids, 
             jb = min(iy + 1, ny - 1) * nx
             ka = max(iz, 0) * nx * ny
             kb = min(iz + 1, nz - 1) * nx * ny
-            wz0 = w * z0
-            wz1 = w * z1
-            grid[ka + ja + ia] += np.float32(wz0 * y0 * x0)
-            grid[ka + ja + ib] += np.float32(wz0 * y0 * x1)
-            grid[ka + jb + ia] += np.float32(wz0 * y1 * x0)
-            grid[ka + jb + ib] += np.float32(wz0 * y1 * x1)
-            grid[kb + ja + ia] += np.float32(wz1 * y0 * x0)
-            grid[kb + ja + ib] += np.float32(wz1 * y0 * x1)
-            grid[kb + jb + ia] += np.float32(wz1 * y1 * x0)
-            grid[kb + jb + ib] += np.float32(wz1 * y1 * x1)
+            wz0 = w * scale * z0
+            wz1 = w * scale * z1
+            grid[ka + ja + ia] += _fixed(wz0 * y0 * x0)
+            grid[ka + ja + ib] += _fixed(wz0 * y0 * x1)
+            grid[ka + jb + ia] += _fixed(wz0 * y1 * x0)
+            grid[ka + jb + ib] += _fixed(wz0 * y1 * x1)
+            grid[kb + ja + ia] += _fixed(wz1 * y0 * x0)
+            grid[kb + ja + ib] += _fixed(wz1 * y0 * x1)
+            grid[kb + jb + ia] += _fixed(wz1 * y1 * x0)
+            grid[kb + jb + ib] += _fixed(wz1 * y1 * x1)
             inside = w * (x0 + x1) * (y0 + y1) * (z0 + z1)
             kept += inside
             gone += w - inside
@@ -384,22 +410,20 @@ _REDUCE_BLOCK = 1 << 14
 
 @njit(cache=True, parallel=True)
 def _reduce_private(grids, scale, out):
-    """out = (sum of the private grids, in order) * scale, zeroing the grids for the next splat; in parallel over
-    blocks of voxels."""
+    """out = float32(sum of the private grids * scale), zeroing the grids for the next splat; in parallel over
+    blocks of voxels. ``scale`` is float64: 1 / (fixed-point scale x voxel volume)."""
     threads, n = grids.shape
     block = min(_REDUCE_BLOCK, max(1, (n + threads - 1) // threads))
     for b in prange((n + block - 1) // block):
         start = b * block
         stop = min(n, start + block)
         for i in range(start, stop):
-            out[i] = grids[0, i]
-            grids[0, i] = 0.0
-        for g in range(1, threads):
-            for i in range(start, stop):
-                out[i] += grids[g, i]
-                grids[g, i] = 0.0
-        for i in range(start, stop):
-            out[i] *= scale
+            total = grids[0, i]
+            grids[0, i] = 0
+            for g in range(1, threads):
+                total += grids[g, i]
+                grids[g, i] = 0
+            out[i] = np.float32(np.float64(total) * scale)
 
 
 # --- what a particle weighs -------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import os
+import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -197,13 +198,20 @@ def write_npz(path: str | os.PathLike[str], attributes: Mapping[str, np.ndarray]
     """Write one frame as a NumPy ``.npz`` (one array per attribute, under its name), atomically; returns the path.
 
     Uncompressed by default (fast, about 25 bytes per particle plus a few hundred bytes of zip headers);
-    ``compressed=True`` uses zip deflate (``np.savez_compressed``): smaller, slower to write. The path is used as
-    given (NumPy's habit of appending ``.npz`` does not apply).
+    ``compressed=True`` uses zip deflate: smaller, slower to write. The path is used as given. The archive is
+    what ``np.savez`` writes (one ``NAME.npy`` member per attribute), except that every member is dated
+    1980-01-01 instead of now, so the same frame always has the same bytes (resumed and distributed runs
+    compare checksums).
     """
     check_attributes(attributes)
-    save = np.savez_compressed if compressed else np.savez
-    with atomic_output(path) as f:
-        save(f, **{name: attributes[name] for name in ATTRIBUTES if name in attributes})
+    method = zipfile.ZIP_DEFLATED if compressed else zipfile.ZIP_STORED
+    with atomic_output(path) as f, zipfile.ZipFile(f, "w", compression=method, allowZip64=True) as archive:
+        for name in ATTRIBUTES:
+            if name in attributes:
+                member = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                member.compress_type = method
+                with archive.open(member, "w", force_zip64=True) as stream:
+                    np.lib.format.write_array(stream, np.asanyarray(attributes[name]), allow_pickle=False)
     return Path(path)
 
 

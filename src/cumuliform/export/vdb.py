@@ -28,8 +28,9 @@ What is written
   OpenVDB's own writer adds (``name``, ``file_bbox_min``/``file_bbox_max``, ``file_voxel_count``,
   ``file_mem_bytes`` (an estimate of OpenVDB's in-memory size), ``file_compression``,
   ``is_saved_as_half_float``), plus ``creator`` and ``cumuliform_shape`` (the array's ``(nx, ny, nz)``, for
-  ``read_vdb``). File metadata: ``creator: cumuliform``. A fresh random UUID per file; grid offsets are
-  written, so readers can seek to one grid.
+  ``read_vdb``). File metadata: ``creator: cumuliform``. The file's UUID is random unless ``file_uuid`` is given
+  (cumuliform's runs derive it from the scene and step, so a frame always has the same bytes); grid offsets
+  are written, so readers can seek to one grid.
 * **Compression**: ``"none"`` (default; what OpenVDB itself writes for fog volumes: it drops zip for them) or
   ``"zip"`` (zlib per node, OpenVDB's ``COMPRESS_ZIP``; each chunk is stored raw when zlib does not make it
   smaller, as OpenVDB does). Blosc is not written (its codec is not in the standard library).
@@ -390,6 +391,7 @@ def write_vdb(
     grid_class: str | Mapping[str, str] = "fog volume",
     metadata: Mapping[str, Any] | None = None,
     grid_metadata: Mapping[str, Mapping[str, Any]] | None = None,
+    file_uuid: uuid.UUID | None = None,
 ) -> list[VdbGridInfo]:
     """Write ``grids`` (name -> float array [z, y, x]) into one OpenVDB file at ``path``, atomically.
 
@@ -402,6 +404,7 @@ def write_vdb(
     grid_class:    OpenVDB grid class ("fog volume", "unknown", "level set", "staggered"), or per grid name.
     metadata:      extra file-level metadata (str, bool, int, float, 3-tuples); ``creator`` is "cumuliform".
     grid_metadata: extra metadata per grid name.
+    file_uuid:     the file's identity (OpenVDB's readers key caches on it); None: a random one.
 
     Returns what was written per grid, in the file's order (the order of ``grids``).
     """
@@ -441,7 +444,7 @@ def write_vdb(
     transform_bytes = _transform_bytes(origin, size)
 
     with atomic_output(path) as f:
-        _write_header(f, file_meta, len(names))
+        _write_header(f, file_meta, len(names), file_uuid or uuid.uuid4())
         infos = []
         for name in names:
             infos.append(_write_grid(f, name, arrays[name], halves[name], float(thresholds[name]), zipped, flags,
@@ -449,9 +452,9 @@ def write_vdb(
     return infos
 
 
-def _write_header(f: BinaryIO, file_meta: Mapping[str, Any], n_grids: int) -> None:
+def _write_header(f: BinaryIO, file_meta: Mapping[str, Any], n_grids: int, file_uuid: uuid.UUID) -> None:
     f.write(struct.pack("<qIIIB", MAGIC, FILE_VERSION, *LIBRARY_VERSION, 1))  # 1: grid offsets are present
-    f.write(str(uuid.uuid4()).encode("ascii"))  # 36 characters, no length
+    f.write(str(file_uuid).encode("ascii"))  # 36 characters, no length
     f.write(_metamap(file_meta))
     f.write(struct.pack("<I", n_grids))
 
