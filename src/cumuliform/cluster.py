@@ -13,6 +13,7 @@ import logging
 import os
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,11 +91,16 @@ class FrameCluster:
         self.options = options
         self.cluster: Any = None
         self.client: Any = None
+        self.start_s = 0.0
+        """Seconds to start (or reach) the cluster and check its workers."""
+        self.ship_s = 0.0
+        """Seconds to send the job (simulation and primitive) to every worker."""
 
     def __enter__(self) -> "FrameCluster":
         from distributed import Client, LocalCluster
 
         options = self.options
+        started = time.perf_counter()
         try:
             if options.scheduler:
                 try:
@@ -115,6 +121,7 @@ class FrameCluster:
         except BaseException:
             self.__exit__()
             raise
+        self.start_s = time.perf_counter() - started
         return self
 
     def _check_workers(self) -> None:
@@ -137,7 +144,9 @@ class FrameCluster:
 
         if not tasks:
             return
+        started = time.perf_counter()
         shipped = self.client.scatter(job, broadcast=True, hash=False)
+        self.ship_s = time.perf_counter() - started
         threads = self.options.numba_threads()
         futures = [self.client.submit(compute_frame, shipped, step, kinds, threads, pure=False)
                    for step, kinds in tasks]

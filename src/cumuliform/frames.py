@@ -61,6 +61,7 @@ class FrameJob:
     half_vdb: bool = False
     vdb_grids: tuple[str, ...] = ("density",)
     _buffers: FrameBuffers | None = field(default=None, repr=False, compare=False)
+    _density: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         unknown = [g for g in self.vdb_grids if g not in VDB_GRIDS]
@@ -70,7 +71,7 @@ class FrameJob:
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        state["_buffers"] = None  # per-process memory, made again where the job lands
+        state["_buffers"] = state["_density"] = None  # per-process memory, made again where the job lands
         return state
 
     def options(self, kind: str) -> str:
@@ -83,14 +84,16 @@ class FrameJob:
         """Write the ``kinds`` of files of ``step`` under ``folder`` (at ``frame_file`` paths, atomically); returns
         seconds spent on "splat", "render" and "exports". Uses ``numba.get_num_threads()`` threads."""
         threads = numba.get_num_threads()
-        if self._buffers is None:
+        if self._buffers is None:  # reused frame after frame: no fresh pages to fault in per frame
             self._buffers = FrameBuffers.for_simulation(self.sim)
+            self._density = np.empty(self.grid.shape, np.float32)
         buffers, sim, params = self._buffers, self.sim, self.params
         timings = {"splat": 0.0, "render": 0.0, "exports": 0.0}
         density = None
         if {"png", "exr", "vdb"} & set(kinds):
             started = time.perf_counter()
-            density = frame_density(sim, step, self.grid, threads, buffers, ceiling=self.ceiling).density
+            density = frame_density(sim, step, self.grid, threads, buffers, out=self._density,
+                                    ceiling=self.ceiling).density
             timings["splat"] = time.perf_counter() - started
         if {"png", "exr"} & set(kinds):
             started = time.perf_counter()

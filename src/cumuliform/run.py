@@ -157,7 +157,8 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     ``params`` overrides the scene's [render]. Files the manifest lists with the bytes they still have are kept
     unless ``overwrite``, so a killed run resumes where it stopped; a folder made from another scene or other
     settings is an ``OutputFolderError`` unless ``overwrite``. ``threads``: Numba threads of a serial run.
-    ``cluster``: compute the frames on Dask instead. ``max_memory`` (bytes): refuse, before any frame, a run whose
+    ``cluster``: compute the frames on Dask instead (a script that starts local workers needs the usual
+    ``if __name__ == "__main__":`` guard: Dask spawns worker processes that import it). ``max_memory`` (bytes): refuse, before any frame, a run whose
     ``memory_estimate`` has a process above it (also refused: above this machine's available memory).
     """
     out = Path(out)
@@ -210,6 +211,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
         if progress is not None:
             progress("render", done, len(steps))
         started = time.perf_counter()
+        fixed_costs = {"cluster_start_s": 0.0, "ship_job_s": 0.0}
         if cluster is None:
             _run_serially(job, tasks, out, threads, frame_done)
         else:
@@ -219,6 +221,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
                     estimate = estimate_for(len(limits))
                     _refuse_if_too_big(estimate, max_memory, False, limits, exports)
                 frames_cluster.run(job, tasks, frame_done)
+            fixed_costs = {"cluster_start_s": frames_cluster.start_s, "ship_job_s": frames_cluster.ship_s}
         frames_wall_s = time.perf_counter() - started
         if "usd" in exports and (overwrite or not manifest.finished(USD_FILE)):
             _write_usd(sim, steps, out / USD_FILE, params.fps)
@@ -248,6 +251,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
             "render_s_per_frame": timings["render"] / rendered if rendered else None,
             "frames_wall_s": frames_wall_s,
             "frames_per_minute": 60.0 * len(tasks) / frames_wall_s if tasks and frames_wall_s > 0 else None,
+            **fixed_costs,
             "workers": {"kind": "serial" if cluster is None else ("local" if local else "scheduler"),
                         "count": (cluster.workers if local else None) if cluster else 1,
                         "numba_threads_per_worker": frame_threads if cluster is None or local else
