@@ -3,11 +3,12 @@
 Prints one JSON object. Goals (issue 6, 2-core machine): 2 local workers render at least 1.7x the frames per
 minute of 1 worker, and the Dask path with 1 worker is less than 10 % slower than the plain serial path with one
 thread. Every configuration renders the same frames of the same simulation (built once here), each into its own
-folder; their files are checked to be byte-identical. Frames per minute are given two ways: over the whole frame
+folder; their files are checked to be byte-identical. The configurations run in turn, ``--repeat`` rounds, and
+each keeps its best round (the machine is shared: a round can be slowed by other work). Frames per minute are given two ways: over the whole frame
 phase (cluster start and the shipping of the simulation included, fixed costs a longer run spreads thinner), and
 steady (those fixed costs left out). The serial run with all cores is shown for reference.
 
-    python benchmarks/bench_cluster.py                 # fig5, 24 frames at 1280x720
+    python benchmarks/bench_cluster.py                 # fig5, 32 frames at 1280x720, 2 rounds
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ def files_of(folder: Path) -> dict[str, bytes]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="fig5")
-    parser.add_argument("--frames", type=int, default=24, help="frames to render per configuration")
+    parser.add_argument("--frames", type=int, default=32, help="frames to render per configuration")
+    parser.add_argument("--repeat", type=int, default=2, help="rounds over all configurations")
     parser.add_argument("--resolution", default="1280x720")
     args = parser.parse_args()
     scene = load_scene(args.preset)
@@ -53,19 +55,24 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench-cluster-") as temp:
         warm = dataclasses.replace(params, start_step=sim.steps, width=64, height=36)
         run_scene(scene, Path(temp) / "warm", params=warm, simulation=sim, gif=False, threads=1)  # compile
-        for name, options in configurations.items():
-            out = Path(temp) / name
-            stats = run_scene(scene, out, params=params, simulation=sim, gif=False, **options).stats["render"]
-            fixed = stats["cluster_start_s"] + stats["ship_job_s"]
-            results[name] = {
-                "frames": stats["rendered_now"],
-                "frames_wall_s": round(stats["frames_wall_s"], 3),
-                "cluster_start_s": round(stats["cluster_start_s"], 3),
-                "ship_job_s": round(stats["ship_job_s"], 3),
-                "frames_per_minute": round(stats["frames_per_minute"], 2),
-                "steady_frames_per_minute": round(60.0 * stats["rendered_now"] / (stats["frames_wall_s"] - fixed), 2),
-            }
-            pictures[name] = files_of(out)
+        for round_ in range(args.repeat):
+            for name, options in configurations.items():
+                out = Path(temp) / f"{name}_{round_}"
+                stats = run_scene(scene, out, params=params, simulation=sim, gif=False, **options).stats["render"]
+                if name in results and results[name]["frames_wall_s"] <= stats["frames_wall_s"]:
+                    continue
+                fixed = stats["cluster_start_s"] + stats["ship_job_s"]
+                results[name] = {
+                    "round": round_,
+                    "frames": stats["rendered_now"],
+                    "frames_wall_s": round(stats["frames_wall_s"], 3),
+                    "cluster_start_s": round(stats["cluster_start_s"], 3),
+                    "ship_job_s": round(stats["ship_job_s"], 3),
+                    "frames_per_minute": round(stats["frames_per_minute"], 2),
+                    "steady_frames_per_minute": round(60.0 * stats["rendered_now"]
+                                                      / (stats["frames_wall_s"] - fixed), 2),
+                }
+                pictures[name] = files_of(out)
     reference = pictures["serial_1_thread"]
     one, two, serial = results["dask_1_worker"], results["dask_2_workers"], results["serial_1_thread"]
     report = {

@@ -150,3 +150,69 @@ def test_a_frame_job_ships_without_its_buffers(serial_run, default_primitive_set
     shipped.write(491, ["npz"], serial_run / "shipped")
     assert (serial_run / "shipped/exports/particles_00491.npz").read_bytes() == \
         (serial_run / "again/exports/particles_00491.npz").read_bytes()
+
+
+def test_an_existing_dask_cluster_renders_the_same_frames(serial_run, tmp_path):
+    from distributed import LocalCluster
+
+    out = tmp_path / "scheduler"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        assert main([*RUN, "--out", str(out), "--export", "vdb,npz,usd", "--vdb-grids", "level", "--exr",
+                     "--scheduler", cluster.scheduler_address, "--threads-per-worker", "1"]) == 0
+    assert outputs(out) == outputs(serial_run)
+    assert json.loads((out / "stats.json").read_text())["render"]["workers"]["kind"] == "scheduler"
+
+
+def test_an_unreachable_scheduler_is_one_line(tmp_path, cached_default_primitive):
+    env = {**os.environ, "DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "2s"}
+    run = subprocess.run([sys.executable, "-m", "cumuliform.cli", *RUN, "--out", str(tmp_path / "x"),
+                          "--scheduler", "tcp://127.0.0.1:9"], capture_output=True, text=True, env=env)
+    assert run.returncode == 2
+    assert run.stderr.strip().count("\n") == 0 and "no Dask scheduler answers" in run.stderr
+
+
+def test_worker_memory_limits_and_this_machine_bound_a_run():
+    from cumuliform.run import MemoryBudgetError, _refuse_if_too_big
+
+    mib = 2**20
+    estimate = {"workers": 3, "worker": {"particle_buffers": 300 * mib, "simulation": 50 * mib, "total": 350 * mib},
+                "driver": {"simulation": 50 * mib, "total": 50 * mib}, "total": 1100 * mib}
+    _refuse_if_too_big(estimate, None, False, {"a": 400 * mib, "b": 0}, [])
+    with pytest.raises(MemoryBudgetError, match=r"each worker needs about 350 MiB \(most for particle_buffers: "
+                                                r"300 MiB\), more than the smallest Dask worker memory limit"):
+        _refuse_if_too_big(estimate, None, False, {"a": 400 * mib, "b": 200 * mib}, [])
+    with pytest.raises(MemoryBudgetError, match="this run needs about 1,100,000 MiB.*use fewer --workers"):
+        huge = {**estimate, "worker": {"particle_buffers": 366_650 * mib, "total": 366_650 * mib},
+                "total": 1_100_000 * mib}
+        _refuse_if_too_big(huge, None, True, {}, ["usd"])
+
+
+def test_the_memory_estimate_bounds_what_a_frame_allocates(serial_run, default_primitive_set):
+    """The worker's estimate (less its copy of the simulation, which exists before) covers the peak of what
+    computing frames allocates, traced, and is not wildly above it."""
+    import dataclasses
+    import tracemalloc
+
+    from cumuliform.frames import FrameJob
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.run import memory_estimate
+    from cumuliform.scene import load_scene
+    from cumuliform.volume import animation_grid, cloud_water_ceiling
+
+    scene = load_scene("fig6")
+    sim = HybridSimulation.build(scene, primitive=default_primitive_set)
+    params = dataclasses.replace(scene.render, width=320, height=180, max_voxels=2_000_000)
+    grid = animation_grid(sim, [451, 491], max_voxels=params.max_voxels)
+    job = FrameJob(sim, grid, params, cloud_water_ceiling(sim), "test")
+    import numba
+
+    estimate = memory_estimate(sim, grid, params, numba.get_num_threads(), ["vdb", "npz"], workers=1)["worker"]
+    frame_items = estimate["total"] - estimate["simulation"] - estimate["frame_files"]
+    tracemalloc.start()
+    try:
+        for step in (451, 491):
+            job.write(step, ["png", "vdb", "npz"], serial_run / "traced")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert 0.3 * frame_items < peak <= frame_items, (peak, estimate)

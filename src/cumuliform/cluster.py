@@ -63,6 +63,11 @@ class ClusterOptions:
         return max(1, available_cores() // self.workers) if self.workers else None
 
 
+NANNY_TRIM = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
+"""Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which also turns off glibc's adaptive mmap
+threshold: every frame's large arrays are then mapped fresh and their pages faulted in again. Measured on fig5 at
+1280x720: 1.62 s a frame instead of 1.50 s. Local workers start without it (docs/cluster.md for other clusters)."""
+
 _one_frame_at_a_time = threading.Lock()
 """Numba's thread pool runs one parallel region per process at a time: a worker with several Dask threads takes
 frames one after another (each one uses all of the worker's Numba threads)."""
@@ -97,14 +102,15 @@ class FrameCluster:
         """Seconds to send the job (simulation and primitive) to every worker."""
 
     def __enter__(self) -> "FrameCluster":
+        import dask
         from distributed import Client, LocalCluster
 
         options = self.options
         started = time.perf_counter()
         try:
             if options.scheduler:
-                try:
-                    self.client = Client(options.scheduler, timeout="20s")
+                try:  # waits up to Dask's connect timeout (distributed.comm.timeouts.connect, 30 s)
+                    self.client = Client(options.scheduler)
                 except (OSError, TimeoutError, ValueError) as error:
                     raise ClusterError(f"--scheduler {options.scheduler}: no Dask scheduler answers there "
                                        f"({error})") from None
@@ -114,8 +120,9 @@ class FrameCluster:
                     raise ClusterError(f"--scheduler {options.scheduler}: the scheduler has no workers (start some "
                                        f"with 'dask worker {options.scheduler} --nthreads 1')") from None
             else:
-                self.cluster = LocalCluster(n_workers=options.workers, threads_per_worker=1, processes=True,
-                                            dashboard_address=None, silence_logs=logging.ERROR)
+                with dask.config.set({NANNY_TRIM: None}):
+                    self.cluster = LocalCluster(n_workers=options.workers, threads_per_worker=1, processes=True,
+                                                dashboard_address=None, silence_logs=logging.ERROR)
                 self.client = Client(self.cluster)
             self._check_workers()
         except BaseException:

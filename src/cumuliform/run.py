@@ -74,8 +74,10 @@ def memory_estimate(sim: HybridSimulation, grid, params: RenderParams, threads: 
                     workers: int = 0) -> dict[str, Any]:
     """Bytes the run needs, by process and item. ``worker``: one process computing frames (``threads`` Numba
     threads): the frame buffers (12 B positions + 4 B water per particle of the busiest step), the density grid,
-    its copy for the renderer and the splat's private grids, the image (linear RGB float32 plus its tone-mapped
-    copy), the OpenVDB writer's copy, and its copy of the simulation (vapour record, genealogy, the primitive's
+    its copy for the renderer and the splat's private grids, the renderer's scratch (136 B per pixel, measured
+    with tracemalloc: rays, linear and tone-mapped images; 12 B per voxel: optical depths towards the sun and up,
+    a reordered density), the particle attributes of ply/npz exports (21 B per particle, plus 25 B for PLY's
+    table), the OpenVDB writer's copy, and its copy of the simulation (vapour record, genealogy, the primitive's
     frames); on a cluster also a frame's files, held twice (written, then read to send). ``driver``: the process
     that plans the run: the simulation, the USD export's frames (kept to the end), and on a cluster the frames
     arriving from ``workers`` workers. Serial runs (``workers=0``) compute frames in the driver.
@@ -87,9 +89,11 @@ def memory_estimate(sim: HybridSimulation, grid, params: RenderParams, threads: 
     worker = {
         "particle_buffers": 16 * particles,
         "density_grids": SPLAT_GRID_BYTES * voxels * threads + 4 * voxels * 2,
-        "image": params.width * params.height * 3 * (4 + 8),
+        "render_scratch": 136 * params.width * params.height + 12 * voxels,
         "simulation": simulation,
     }
+    if "ply" in exports or "npz" in exports:
+        worker["particle_attributes"] = (21 + (25 if "ply" in exports else 0)) * particles
     if "vdb" in exports:
         worker["vdb_writer"] = 8 * voxels
     files = 3 * params.width * params.height + (4 * voxels if "vdb" in exports else 0) + 25 * particles * sum(
