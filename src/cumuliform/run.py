@@ -173,6 +173,8 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out):
         sweep_temp_files(out)
+        if not overwrite:
+            Manifest.open(out, made_from)  # a folder of another run is refused before the simulation, not after
         sim = simulation or HybridSimulation.build(scene, progress=progress)
         steps = params.steps(sim.steps, sim.record.first_condensation_step)
         started = time.perf_counter()
