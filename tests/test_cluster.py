@@ -50,6 +50,11 @@ def test_frames_on_local_dask_workers_have_the_serial_runs_bytes(serial_run, tmp
     # the manifest lists the same files with the same checksums
     listed = json.loads((out / "manifest.json").read_text())["files"]
     assert listed == json.loads((serial_run / "manifest.json").read_text())["files"]
+    # a rerun with nothing left to compute starts no cluster
+    assert main([*RUN, "--out", str(out), "--export", "vdb,npz,usd", "--vdb-grids", "level", "--exr",
+                 "--workers", "2"]) == 0
+    stats = json.loads((out / "stats.json").read_text())["render"]
+    assert stats["rendered_now"] == 0 and stats["cluster_start_s"] == 0.0
 
 
 def test_runs_killed_at_random_moments_resume_to_the_uninterrupted_bytes(tmp_path, cached_default_primitive):
@@ -159,6 +164,8 @@ def test_an_existing_dask_cluster_renders_the_same_frames(serial_run, tmp_path):
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         assert main([*RUN, "--out", str(out), "--export", "vdb,npz,usd", "--vdb-grids", "level", "--exr",
                      "--scheduler", cluster.scheduler_address, "--threads-per-worker", "1"]) == 0
+        assert main([*RUN, "--out", str(out), "--export", "vdb,npz,usd", "--vdb-grids", "level", "--exr",
+                     "--scheduler", cluster.scheduler_address]) == 0  # finished: nothing to send
     assert outputs(out) == outputs(serial_run)
     assert json.loads((out / "stats.json").read_text())["render"]["workers"]["kind"] == "scheduler"
 

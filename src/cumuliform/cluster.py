@@ -149,8 +149,6 @@ class FrameCluster:
         from distributed.client import FutureCancelledError
         from distributed.scheduler import KilledWorker
 
-        if not tasks:
-            return
         started = time.perf_counter()
         shipped = self.client.scatter(job, broadcast=True, hash=False)
         self.ship_s = time.perf_counter() - started

@@ -124,8 +124,9 @@ class Manifest:
         if old_from == made_from:
             return cls(folder, made_from, {} if overwrite else old_files)
         if not overwrite:
-            raise OutputFolderError(f"{folder} holds the output of another run ({describe_difference(old_from, made_from)}); "
-                                    "rerun with --overwrite to replace it, or choose another --out")
+            difference = describe_difference(old_from, made_from)
+            raise OutputFolderError(f"{folder} holds the output of another run ({difference}); rerun with "
+                                    "--overwrite to replace it, or choose another --out")
         for name in old_files:
             (folder / name).unlink(missing_ok=True)
         path.unlink()
@@ -146,7 +147,9 @@ class Manifest:
         self.files[name] = {"sha256": sha256_bytes(data), "bytes": len(data), "options": options}
 
     def record_file(self, name: str, options: str = "") -> None:
-        self.record(name, (self.folder / name).read_bytes(), options)
+        """List a file already written into the folder (hashed as it streams: a PLY cache can be 100 MB)."""
+        path = self.folder / name
+        self.files[name] = {"sha256": sha256_file(path), "bytes": path.stat().st_size, "options": options}
 
     def write_file(self, name: str, data: bytes, options: str = "") -> None:
         """Write ``data`` to ``name`` atomically and list it (for files computed elsewhere, e.g. a Dask worker)."""

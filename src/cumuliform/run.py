@@ -162,8 +162,9 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     unless ``overwrite``, so a killed run resumes where it stopped; a folder made from another scene or other
     settings is an ``OutputFolderError`` unless ``overwrite``. ``threads``: Numba threads of a serial run.
     ``cluster``: compute the frames on Dask instead (a script that starts local workers needs the usual
-    ``if __name__ == "__main__":`` guard: Dask spawns worker processes that import it). ``max_memory`` (bytes): refuse, before any frame, a run whose
-    ``memory_estimate`` has a process above it (also refused: above this machine's available memory).
+    ``if __name__ == "__main__":`` guard: Dask spawns worker processes that import it). ``max_memory`` (bytes):
+    refuse, before any frame, a run whose ``memory_estimate`` has a process above it (also refused: above this
+    machine's available memory).
     """
     out = Path(out)
     params = params or scene.render
@@ -173,8 +174,8 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out):
         sweep_temp_files(out)
-        if not overwrite:
-            Manifest.open(out, made_from)  # a folder of another run is refused before the simulation, not after
+        # a folder of another run is refused before the simulation; --overwrite empties it only once the run fits
+        manifest = None if overwrite else Manifest.open(out, made_from)
         sim = simulation or HybridSimulation.build(scene, progress=progress)
         steps = params.steps(sim.steps, sim.record.first_condensation_step)
         started = time.perf_counter()
@@ -187,10 +188,11 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
         def estimate_for(workers: int) -> dict[str, Any]:
             return memory_estimate(sim, grid, params, frame_threads, exports, workers=workers)
 
+        estimate = estimate_for(cluster.workers if local else 0)  # an existing cluster's workers are counted later
         if cluster is None or local:  # refused before a cluster starts; an existing one is asked for its limits
-            estimate = estimate_for(cluster.workers if local else 0)
             _refuse_if_too_big(estimate, max_memory, local, {}, exports)
-        manifest = Manifest.open(out, made_from, overwrite)
+        if manifest is None:
+            manifest = Manifest.open(out, made_from, overwrite=True)
         kinds = ["png", *(["exr"] if exr else []), *(k for k in exports if k != "usd")]
         todo_of = {step: [k for k in kinds if overwrite or not manifest.finished(frame_file(k, step), job.options(k))]
                    for step in steps}
@@ -218,7 +220,7 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
             progress("render", done, len(steps))
         started = time.perf_counter()
         fixed_costs = {"cluster_start_s": 0.0, "ship_job_s": 0.0}
-        if cluster is None:
+        if cluster is None or not tasks:  # no cluster is started for a run that has nothing left to compute
             _run_serially(job, tasks, out, threads, frame_done)
         else:
             with FrameCluster(cluster) as frames_cluster:

@@ -329,10 +329,20 @@ def weighted_mean(positions: np.ndarray, weights: np.ndarray, values: np.ndarray
 def _fixed_point_scale(weights: np.ndarray) -> float:
     """The power of two that maps the weights to fixed point: their absolute sum times it is below
     2**FIXED_POINT_BITS (so also every voxel's sum, plus at most half a unit of rounding per deposit)."""
-    total = float(np.abs(weights).sum(dtype=np.float64))
+    total = _absolute_sum(weights)
     if not math.isfinite(total):
         raise ValueError("weights must be finite numbers")
     return math.ldexp(1.0, FIXED_POINT_BITS - math.frexp(total)[1]) if total > 0 else 1.0
+
+
+@njit(cache=True)
+def _absolute_sum(values):
+    """float64 sum of |values|, in order: no temporary array (a frame's weights are 4 bytes per particle), and the
+    same total on every machine (a parallel sum would depend on the thread count)."""
+    total = 0.0
+    for v in values:
+        total += abs(np.float64(v))
+    return total
 
 
 @njit(cache=True, inline="always")
