@@ -9,6 +9,10 @@ Public API (more stages arrive with the hybrid simulation):
 
 __version__ = "0.1.0"
 
+from cumuliform._threading import THREADING_LAYER, choose_threading_layer
+
+choose_threading_layer()  # before any kernel runs: Numba fixes its layer at the first parallel launch
+
 from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.fileformat import PrimitiveFileError, read_primitive, write_primitive
 from cumuliform.primitive.params import PrimitiveParams, Sounding
@@ -22,6 +26,6 @@ def default_primitive() -> PrimitiveSet:
 
 
 __all__ = [
-    "PrimitiveFileError", "PrimitiveParams", "PrimitiveSet", "Sounding", "cached_primitive", "default_primitive",
+    "THREADING_LAYER", "PrimitiveFileError", "PrimitiveParams", "PrimitiveSet", "Sounding", "cached_primitive", "default_primitive",
     "read_primitive", "simulate_primitive", "write_primitive",
 ]

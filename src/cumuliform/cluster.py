@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from typing import Any
 import numba
 
 from cumuliform import __version__
+from cumuliform._threading import KERNEL_LOCK
 from cumuliform.frames import FRAME_FORMAT_VERSION, FrameJob, frame_file
 
 FrameDone = Callable[[int, dict[str, bytes], dict[str, float]], None]
@@ -68,15 +68,11 @@ NANNY_TRIM = "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_"
 threshold: every frame's large arrays are then mapped fresh and their pages faulted in again. Measured on fig5 at
 1280x720: 1.62 s a frame instead of 1.50 s. Local workers start without it (docs/cluster.md for other clusters)."""
 
-_one_frame_at_a_time = threading.Lock()
-"""Numba's thread pool runs one parallel region per process at a time: a worker with several Dask threads takes
-frames one after another (each one uses all of the worker's Numba threads)."""
-
 
 def compute_frame(job: FrameJob, step: int, kinds: list[str],
                   numba_threads: int | None) -> tuple[dict[str, bytes], dict[str, float]]:
     """The Dask task: the files of one frame, as bytes, and the seconds it spent per part."""
-    with _one_frame_at_a_time:
+    with KERNEL_LOCK:  # a worker with several Dask threads takes frames one after another
         if numba_threads:
             numba.set_num_threads(min(numba_threads, numba.config.NUMBA_NUM_THREADS))
         with tempfile.TemporaryDirectory(prefix="cumuliform-frame-") as temp:
