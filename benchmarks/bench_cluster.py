@@ -23,7 +23,7 @@ from pathlib import Path
 from cumuliform import default_primitive
 from cumuliform.cluster import ClusterOptions, available_cores
 from cumuliform.hybrid import HybridSimulation
-from cumuliform.run import run_scene
+from cumuliform.run import RunOptions, run_scene
 from cumuliform.scene import load_scene
 
 
@@ -45,20 +45,20 @@ def main() -> int:
     params = dataclasses.replace(scene.render, width=width, height=height, every_steps=every,
                                  start_step=sim.steps - every * (args.frames - 1), end_step=sim.steps)
     configurations = {
-        "serial_1_thread": {"threads": 1},
-        "dask_1_worker": {"cluster": ClusterOptions(workers=1, threads_per_worker=1)},
-        "dask_2_workers": {"cluster": ClusterOptions(workers=2, threads_per_worker=1)},
-        "serial_all_cores": {"threads": available_cores()},
+        "serial_1_thread": RunOptions(params, gif=False, threads=1),
+        "dask_1_worker": RunOptions(params, gif=False, cluster=ClusterOptions(workers=1, threads_per_worker=1)),
+        "dask_2_workers": RunOptions(params, gif=False, cluster=ClusterOptions(workers=2, threads_per_worker=1)),
+        "serial_all_cores": RunOptions(params, gif=False, threads=available_cores()),
     }
     results: dict[str, dict] = {}
     pictures: dict[str, dict[str, bytes]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-cluster-") as temp:
         warm = dataclasses.replace(params, start_step=sim.steps, width=64, height=36)
-        run_scene(scene, Path(temp) / "warm", params=warm, simulation=sim, gif=False, threads=1)  # compile
+        run_scene(scene, Path(temp) / "warm", RunOptions(warm, gif=False, threads=1), simulation=sim)  # compile
         for round_ in range(args.repeat):
             for name, options in configurations.items():
                 out = Path(temp) / f"{name}_{round_}"
-                stats = run_scene(scene, out, params=params, simulation=sim, gif=False, **options).stats["render"]
+                stats = run_scene(scene, out, options, simulation=sim).stats["render"]
                 if name in results and results[name]["frames_wall_s"] <= stats["frames_wall_s"]:
                     continue
                 fixed = stats["cluster_start_s"] + stats["ship_job_s"]

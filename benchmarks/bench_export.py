@@ -16,11 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from cumuliform import default_primitive
-from cumuliform.export.particles import particle_attributes, write_npz, write_ply, write_usd_points
+from cumuliform.export.particles import step_attributes, write_npz, write_ply, write_usd_points
 from cumuliform.export.vdb import write_vdb
+from cumuliform.frames import simulation_grid
 from cumuliform.hybrid import HybridSimulation
 from cumuliform.scene import load_scene
-from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density
+from cumuliform.volume import step_density
 
 
 def timed(work) -> float:
@@ -36,16 +37,16 @@ def main() -> int:
     scene = load_scene(args.preset)
     sim = HybridSimulation.build(scene, primitive=default_primitive())
     step = sim.steps
-    grid = animation_grid(sim, [step], max_voxels=scene.render.max_voxels)
-    density = frame_density(sim, step, grid, ceiling=cloud_water_ceiling(sim)).density
-    frame = sim.cloud_particles(step)
-    attributes = particle_attributes(sim, frame)
+    grid = simulation_grid(sim, [step], scene.render.max_voxels)
+    cloud = sim.step(step)
+    density = step_density(cloud, grid, ceiling=sim.max_cloud_water()).density
+    attributes = step_attributes(cloud)
     rows = {}
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder)
         jobs = {
-            "vdb_float": (out / "d.vdb", lambda p: write_vdb(p, {"density": density}, transform=grid)),
-            "vdb_half": (out / "h.vdb", lambda p: write_vdb(p, {"density": density}, transform=grid, half=True)),
+            "vdb_float": (out / "d.vdb", lambda p: write_vdb(p, {"density": density}, grid=grid)),
+            "vdb_half": (out / "h.vdb", lambda p: write_vdb(p, {"density": density}, grid=grid, half=True)),
             "ply": (out / "p.ply", lambda p: write_ply(p, attributes)),
             "npz": (out / "p.npz", lambda p: write_npz(p, attributes)),
             "usd_one_frame": (out / "p.usdc", lambda p: write_usd_points(p, [(float(step), attributes)])),
@@ -53,7 +54,7 @@ def main() -> int:
         for name, (path, write) in jobs.items():
             seconds = timed(lambda: write(path))
             rows[name] = {"seconds": round(seconds, 3), "bytes": path.stat().st_size}
-    particles = len(frame.positions)
+    particles = cloud.n_particles
     for name in ("ply", "npz", "usd_one_frame"):
         rows[name]["bytes_per_particle"] = round(rows[name]["bytes"] / particles, 2)
     active = int(np.count_nonzero(density))

@@ -25,11 +25,11 @@ from cumuliform.hybrid import HybridSimulation
 from cumuliform.scene import load_scene
 
 
-def evaluate_all(sim: HybridSimulation, buffer: np.ndarray) -> tuple[float, int]:
+def evaluate_all(sim: HybridSimulation, buffers) -> tuple[float, int]:
     started = time.perf_counter()
     total = 0
     for t in range(sim.steps + 1):
-        total += len(sim.cloud_particles(t, out=buffer).positions)
+        total += sim.step(t, buffers).n_particles
     return time.perf_counter() - started, total
 
 
@@ -59,17 +59,18 @@ def main() -> int:
     fixed_traced, _ = tracemalloc.get_traced_memory()
     counts = sim.genealogy.cloud_counts.sum(axis=1)
     largest = int(counts.max())
-    sim.cloud_particles(sim.steps)  # load the compiled kernel before timing
+    sim.step(sim.steps)  # load the compiled kernel before timing
     tracemalloc.reset_peak()
     before_eval, _ = tracemalloc.get_traced_memory()
-    buffer = np.empty(3 * largest, np.float32)
+    buffers = sim.step_buffers()
     times = []
     for _ in range(args.repeat):
-        wall, total = evaluate_all(sim, buffer)
+        wall, total = evaluate_all(sim, buffers)
         times.append(wall)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     per_particle = (peak - before_eval) / largest
+    buffer = buffers.get("positions", 3)
     reference = min(copy_reference(counts, buffer) for _ in range(args.repeat))
     best = min(times)
     result = {

@@ -4,11 +4,9 @@ bytes of an uninterrupted run; the output folder's manifest, lock and clean-up."
 import json
 import os
 import pickle
-import random
-import signal
 import subprocess
 import sys
-import time
+from pathlib import Path
 
 import pytest
 
@@ -16,7 +14,10 @@ from cumuliform.cli import main
 from cumuliform.outputs import (TEMP_FILE, Manifest, OutputFolderError, OutputLock, describe_difference,
                                 sha256_file, sweep_temp_files)
 
-RUN = ["run", "fig6", "--resolution", "96x64", "--every", "10", "--export", "vdb,npz", "--quiet", "--no-gif"]
+TINY = str(Path(__file__).parent / "scenes" / "tiny.toml")
+RUN = ["run", TINY, "--every", "10", "--export", "vdb,npz", "--quiet", "--no-gif"]
+FRAMES = 10
+"""The tiny scene's frames at every 10th step: 335 ... 415, and its last step 420."""
 
 
 def outputs(folder):
@@ -41,7 +42,7 @@ def test_frames_on_local_dask_workers_have_the_serial_runs_bytes(serial_run, tmp
     assert main([*RUN, "--out", str(out), "--export", "vdb,npz,usd", "--vdb-grids", "level", "--exr",
                  "--workers", "2"]) == 0
     serial, distributed = outputs(serial_run), outputs(out)
-    assert len(serial) == 1 + 17 * 4  # USD + per frame: PNG, EXR, OpenVDB, npz
+    assert len(serial) == 3 + FRAMES * 5  # USD stage (3 files) + per frame: PNG, EXR, OpenVDB, npz, USD
     assert distributed.keys() == serial.keys()
     assert [name for name in serial if distributed[name] != serial[name]] == []
     stats = json.loads((out / "stats.json").read_text())
@@ -57,40 +58,65 @@ def test_frames_on_local_dask_workers_have_the_serial_runs_bytes(serial_run, tmp
     assert stats["rendered_now"] == 0 and stats["cluster_start_s"] == 0.0
 
 
-def test_runs_killed_at_random_moments_resume_to_the_uninterrupted_bytes(tmp_path, cached_default_primitive):
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    command = [sys.executable, "-m", "cumuliform.cli", *RUN]
+KILLER = """
+import os, signal, sys
+from contextlib import contextmanager
+import cumuliform.atomic as atomic
+
+kill_at, counter = int(sys.argv[1]), sys.argv[2]
+real, writes = atomic.atomic_path, [0]
+
+@contextmanager
+def dying(path, suffix=None):
+    # the kill_at-th atomic write of this process dies: odd ones before any byte, even ones with the temp file
+    # complete but not yet renamed into place
+    writes[0] += 1
+    with open(counter, "w") as f:
+        f.write(str(writes[0]))
+    with real(path, suffix) as temp:
+        if writes[0] == kill_at and kill_at % 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+        yield temp
+        if writes[0] == kill_at:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+atomic.atomic_path = dying  # before the writers import it
+from cumuliform.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def test_runs_killed_mid_write_resume_to_the_uninterrupted_bytes(tmp_path, cached_default_primitive):
+    """Five runs into one folder, each killed by SIGKILL in the middle of one of its file writes (chosen, not
+    timed: the verdict does not depend on the machine's speed), then a run to the end."""
+    def run(kill_at: int, out: Path) -> tuple[int, int]:
+        counter = tmp_path / "writes"
+        done = subprocess.run([sys.executable, "-c", KILLER, str(kill_at), str(counter), *RUN, "--out", str(out)])
+        return done.returncode, int(counter.read_text())
+
     reference = tmp_path / "reference"
-    started = time.perf_counter()
-    subprocess.run([*command, "--out", str(reference)], check=True, env=env)
-    whole = time.perf_counter() - started
+    assert run(0, reference)[0] == 0
     expected = outputs(reference)
     out = tmp_path / "killed"
-    moments = random.Random(20261213)
-    killed_with_work_done = 0
-    for attempt in range(5):
-        process = subprocess.Popen([*command, "--out", str(out)], env=env)
-        time.sleep(moments.uniform(0.3, whole))
-        if process.poll() is None:
-            process.send_signal(signal.SIGKILL)
-        process.wait()
+    for kill_at in (4, 9, 1, 6, 3):  # early and late writes, frames and manifest saves, before and after the data
+        code, writes = run(kill_at, out)
+        assert code == -9 and writes == kill_at
         # whatever the moment, the manifest never lists a file that is not complete
         if (out / "manifest.json").exists():
             listed = json.loads((out / "manifest.json").read_text())["files"]
-            killed_with_work_done += bool(listed)
             for name, entry in listed.items():
-                assert sha256_file(out / name) == entry["sha256"], (attempt, name)
+                assert sha256_file(out / name) == entry["sha256"], (kill_at, name)
                 assert (out / name).read_bytes() == expected[name]
-    assert killed_with_work_done >= 2  # the kills landed while frames were being written, not only at start-up
-    subprocess.run([*command, "--out", str(out)], check=True, env=env)
+    assert run(0, out)[0] == 0
     assert outputs(out) == expected
     assert temp_files(out) == []
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["render"]["resumed"] + stats["render"]["rendered_now"] == stats["render"]["frames"] == 17
+    assert stats["render"]["resumed"] + stats["render"]["rendered_now"] == stats["render"]["frames"] == FRAMES
+    assert stats["render"]["resumed"] > 0  # the killed runs had finished frames
 
 
 def test_a_rerun_clears_temp_files_left_by_a_killed_writer(serial_run):
-    left = serial_run / "frames" / ".frame_00333.png.0123456789ab.tmp.png"
+    left = serial_run / "frames" / ".frame_00335.png.0123456789ab.tmp.png"
     left.write_bytes(b"torn")
     ours_not = serial_run / "frames" / ".notes.txt"
     ours_not.write_text("a user's file")
@@ -140,21 +166,26 @@ def test_sweep_removes_only_atomic_temp_names(tmp_path):
     assert all(p.exists() for p in theirs)
 
 
-def test_a_frame_job_ships_without_its_buffers(serial_run, default_primitive_set):
+def _job(params=None, outputs=("npz",), primitive=None):
+    from cumuliform.export.registry import choose_outputs
     from cumuliform.frames import FrameJob
     from cumuliform.hybrid import HybridSimulation
     from cumuliform.scene import load_scene
-    from cumuliform.volume import animation_grid, cloud_water_ceiling
 
-    sim = HybridSimulation.build(load_scene("fig6"), primitive=default_primitive_set)
-    job = FrameJob(sim, animation_grid(sim, [491]), load_scene("fig6").render, cloud_water_ceiling(sim), "test")
-    job.write(491, ["npz"], serial_run / "again")
+    scene = load_scene(TINY)
+    sim = HybridSimulation.build(scene, primitive=primitive)
+    return FrameJob.for_steps(sim, [380, 420], params or scene.render, tuple(choose_outputs(list(outputs))), "test")
+
+
+def test_a_frame_job_ships_without_its_buffers(serial_run, default_primitive_set):
+    job = _job(primitive=default_primitive_set)
+    job.write(420, ["npz"], serial_run / "again")
     assert job._buffers is not None
     shipped = pickle.loads(pickle.dumps(job))
-    assert shipped._buffers is None and shipped.sim.mapper.count(491) == sim.mapper.count(491)
-    shipped.write(491, ["npz"], serial_run / "shipped")
-    assert (serial_run / "shipped/exports/particles_00491.npz").read_bytes() == \
-        (serial_run / "again/exports/particles_00491.npz").read_bytes()
+    assert shipped._buffers is None and shipped.sim.mapper.count(420) == job.sim.mapper.count(420)
+    shipped.write(420, ["npz"], serial_run / "shipped")
+    assert (serial_run / "shipped/exports/particles_00420.npz").read_bytes() == \
+        (serial_run / "again/exports/particles_00420.npz").read_bytes()
 
 
 def test_an_existing_dask_cluster_renders_the_same_frames(serial_run, tmp_path):
@@ -184,14 +215,14 @@ def test_worker_memory_limits_and_this_machine_bound_a_run():
     mib = 2**20
     estimate = {"workers": 3, "worker": {"particle_buffers": 300 * mib, "simulation": 50 * mib, "total": 350 * mib},
                 "driver": {"simulation": 50 * mib, "total": 50 * mib}, "total": 1100 * mib}
-    _refuse_if_too_big(estimate, None, False, {"a": 400 * mib, "b": 0}, [])
+    _refuse_if_too_big(estimate, None, False, {"a": 400 * mib, "b": 0})
     with pytest.raises(MemoryBudgetError, match=r"each worker needs about 350 MiB \(most for particle_buffers: "
                                                 r"300 MiB\), more than the smallest Dask worker memory limit"):
-        _refuse_if_too_big(estimate, None, False, {"a": 400 * mib, "b": 200 * mib}, [])
+        _refuse_if_too_big(estimate, None, False, {"a": 400 * mib, "b": 200 * mib})
     with pytest.raises(MemoryBudgetError, match="this run needs about 1,100,000 MiB.*use fewer --workers"):
         huge = {**estimate, "worker": {"particle_buffers": 366_650 * mib, "total": 366_650 * mib},
                 "total": 1_100_000 * mib}
-        _refuse_if_too_big(huge, None, True, {}, ["usd"])
+        _refuse_if_too_big(huge, None, True, {})
 
 
 def test_the_memory_estimate_bounds_what_a_frame_allocates(serial_run, default_primitive_set):
@@ -200,24 +231,18 @@ def test_the_memory_estimate_bounds_what_a_frame_allocates(serial_run, default_p
     import dataclasses
     import tracemalloc
 
-    from cumuliform.frames import FrameJob
-    from cumuliform.hybrid import HybridSimulation
-    from cumuliform.run import memory_estimate
-    from cumuliform.scene import load_scene
-    from cumuliform.volume import animation_grid, cloud_water_ceiling
-
-    scene = load_scene("fig6")
-    sim = HybridSimulation.build(scene, primitive=default_primitive_set)
-    params = dataclasses.replace(scene.render, width=320, height=180, max_voxels=2_000_000)
-    grid = animation_grid(sim, [451, 491], max_voxels=params.max_voxels)
-    job = FrameJob(sim, grid, params, cloud_water_ceiling(sim), "test")
     import numba
 
-    estimate = memory_estimate(sim, grid, params, numba.get_num_threads(), ["vdb", "npz"], workers=1)["worker"]
+    from cumuliform.run import memory_estimate
+    from cumuliform.scene import load_scene
+
+    params = dataclasses.replace(load_scene(TINY).render, width=320, height=180, max_voxels=2_000_000)
+    job = _job(params, ("png", "vdb", "npz"), default_primitive_set)
+    estimate = memory_estimate(job, numba.get_num_threads(), workers=1)["worker"]
     frame_items = estimate["total"] - estimate["simulation"] - estimate["frame_files"]
     tracemalloc.start()
     try:
-        for step in (451, 491):
+        for step in (380, 420):
             job.write(step, ["png", "vdb", "npz"], serial_run / "traced")
         peak = tracemalloc.get_traced_memory()[1]
     finally:

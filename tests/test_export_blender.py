@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from cumuliform.export.vdb import write_vdb
-from cumuliform.volume import GridSpec
+from cumuliform.grid import GridSpec
 
 BLENDER = shutil.which("blender")
 SCRIPT = Path(__file__).parent / "blender" / "render_vdb.py"
@@ -28,7 +28,7 @@ def test_blender_imports_and_renders_an_exported_frame(tmp_path):
     blob = np.exp(-((x - 24) ** 2 + (y - 24) ** 2 + (z - 20) ** 2) / (2 * 8.0 ** 2))
     density = (2e-3 * blob * (blob > 0.05)).astype(np.float32)
     grid = GridSpec(origin=(-1200.0, -1200.0, 500.0), voxel_size=50.0, shape=density.shape)
-    vdb = write_vdb(tmp_path / "cloud_0001.vdb", {"density": density}, transform=grid) and tmp_path / "cloud_0001.vdb"
+    vdb = write_vdb(tmp_path / "cloud_0001.vdb", {"density": density}, grid=grid) and tmp_path / "cloud_0001.vdb"
     out = tmp_path / "render.png"
     run = subprocess.run([BLENDER, "-b", "--factory-startup", "--python", str(SCRIPT), "--", str(vdb), str(out)],
                          capture_output=True, text=True, timeout=600)

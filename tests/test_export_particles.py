@@ -11,10 +11,11 @@ import pytest
 from cumuliform.export import particles
 from cumuliform.export.particles import (
     check_attributes,
-    particle_attributes,
     read_npz,
     read_ply,
     read_usd_points,
+    step_attributes,
+    stitch_usd_frames,
     write_npz,
     write_ply,
     write_usd_points,
@@ -335,40 +336,31 @@ def fig6(default_primitive_set):
 
 
 @needs_usd
-def test_attributes_of_a_real_frame_round_trip_through_every_format(fig6, tmp_path):
+def test_attributes_of_a_real_step_round_trip_through_every_format(fig6, tmp_path):
     sim = fig6
     step = sim.record.first_condensation_step + 40
-    frame = sim.cloud_particles(step)
-    attributes = particle_attributes(sim, frame)
-    n = len(frame.positions)
+    cloud = sim.step(step)
+    attributes = step_attributes(cloud)
+    n = cloud.n_particles
     assert n > 0 and check_attributes(attributes) == n
-    assert attributes["position"] is frame.positions
-    np.testing.assert_array_equal(attributes["level"], frame.level)
-    np.testing.assert_array_equal(attributes["copy_id"], frame.copy_id)
+    assert attributes["position"] is cloud.positions
+    np.testing.assert_array_equal(attributes["level"], sim.genealogy.level[attributes["copy_id"]])
     dt = sim.scene.atmosphere.dt_s
     t0 = sim.genealogy.t0[attributes["copy_id"]]
     np.testing.assert_allclose(attributes["age"], (step - t0) * dt, rtol=1e-6)
     assert attributes["age"].min() >= 0
-    has_water = sim.mapper.primitive.cloud_water is not None
-    assert ("cloud_water" in attributes) == has_water
-    if has_water:
-        np.testing.assert_array_equal(attributes["cloud_water"], sim.mapper.cloud_water(frame))
-    assert "cloud_water" not in particle_attributes(sim, frame, water=False)
-    given = np.full(n, 2e-4, np.float32)
-    assert particle_attributes(sim, frame, water=given)["cloud_water"] is given
-    with pytest.raises(ValueError, match="'cloud_water'"):
-        particle_attributes(sim, frame, water=given[:-1])
+    assert attributes["cloud_water"] is cloud.cloud_water
 
     assert_same(read_ply(write_ply(tmp_path / "f.ply", attributes)), attributes)
     assert_same(read_npz(write_npz(tmp_path / "f.npz", attributes)), attributes)
-    later = particle_attributes(sim, sim.cloud_particles(step + 5))
+    later = {k: v.copy() for k, v in step_attributes(sim.step(step + 5)).items()}
     back = read_usd_points(write_usd_points(tmp_path / "f.usdc", [(step, attributes), (step + 5, later)]))
     assert_same(back[0][1], attributes)
     assert_same(back[1][1], later)
-
-
-def test_frame_of_another_simulation_is_refused(fig6):
-    frame = fig6.cloud_particles(fig6.steps)
-    other = type(fig6)(**{**fig6.__dict__, "genealogy": None})
-    with pytest.raises(ValueError, match="another"):
-        particle_attributes(other, frame)
+    # one file per frame, stitched into one stage that plays them as value clips
+    frames = [write_usd_points(tmp_path / "usd" / f"p_{t}.usdc", [(t, a)]) for t, a in ((step, attributes),
+                                                                                      (step + 5, later))]
+    stitched = read_usd_points(stitch_usd_frames(tmp_path / "cloud.usda", frames, fps=12))
+    assert [t for t, _ in stitched] == [step, step + 5]
+    assert_same(stitched[0][1], attributes)
+    assert_same(stitched[1][1], later)

@@ -19,7 +19,10 @@ import numpy as np
 import pytest
 
 from cumuliform.export import vdb
-from cumuliform.export.vdb import VolumeTransform, read_vdb, write_vdb
+from cumuliform.export.vdb import write_vdb
+from cumuliform.grid import GridSpec
+import vdb_reader
+from vdb_reader import read_vdb
 
 HERE = Path(__file__).resolve().parent
 CHECK_SCRIPT = HERE / "vdb_reference_check.py"
@@ -138,7 +141,8 @@ def many_grids() -> dict[str, np.ndarray]:
     }
 
 
-TRANSFORM = VolumeTransform(origin=(-1234.5, 250.0, 75.0), voxel_size=25.0)
+TRANSFORM = GridSpec(origin=(-1234.5, 250.0, 75.0), voxel_size=25.0, shape=(200, 200, 5000))
+"""Big enough for every test array: arrays start at its voxel [0, 0, 0]."""
 IJK = [(0, 0, 0), (1, 2, 3), (128, 69, 36), (4099, 2, 8), (-3, 7, 11)]
 
 
@@ -191,7 +195,7 @@ def assert_matches(result: dict, expected: dict[str, np.ndarray], transform, hal
 def test_reference_reads_every_grid_exactly(openvdb, tmp_path, compression):
     grids = many_grids()
     path = tmp_path / f"many_{compression}.vdb"
-    infos = write_vdb(path, grids, transform=TRANSFORM, compression=compression)
+    infos = write_vdb(path, grids, grid=TRANSFORM, compression=compression)
     assert [i.name for i in infos] == list(grids)
     result = reference_check(tmp_path, path, grids, IJK)
     assert_matches(result, grids, TRANSFORM)
@@ -208,7 +212,7 @@ def test_reference_without_delayed_loading(openvdb, tmp_path):
     """OpenVDB reads leaf buffers lazily from a memory map by default; read them eagerly too."""
     grids = {"density": blobs((24, 33, 50), 5, seed=3), "borders": border_grid()}
     path = tmp_path / "eager.vdb"
-    write_vdb(path, grids, transform=TRANSFORM)
+    write_vdb(path, grids, grid=TRANSFORM)
     result = reference_check(tmp_path, path, grids, IJK, env={"OPENVDB_DISABLE_DELAYED_LOAD": "1"})
     assert_matches(result, grids, TRANSFORM)
 
@@ -221,7 +225,7 @@ def test_reference_half_float(openvdb, tmp_path, compression):
     density[2, 0, 0] = -3.0e-5  # a subnormal half
     full = blobs((30, 41, 52), 4, seed=6)
     path = tmp_path / "half.vdb"
-    infos = write_vdb(path, {"density": density, "full": full}, transform=TRANSFORM, half=["density"],
+    infos = write_vdb(path, {"density": density, "full": full}, grid=TRANSFORM, half=["density"],
                       compression=compression)
     assert [i.half for i in infos] == [True, False]
     stored = density.astype(np.float16).astype(np.float32)
@@ -233,13 +237,11 @@ def test_reference_half_float(openvdb, tmp_path, compression):
     assert result["grids"]["density"]["max_rel_diff_from_original"] <= 2.0 ** -11 + 1e-12
 
 
-def test_reference_transform_of_a_gridspec_and_unequal_voxels(openvdb, tmp_path):
-    from cumuliform.volume import GridSpec
-
+def test_reference_transform_of_a_gridspec(openvdb, tmp_path):
     a = blobs((12, 17, 9), 3, seed=9)
     spec = GridSpec(origin=(1234.567, -89.1, 3.3), voxel_size=33.3, shape=a.shape)
     path = tmp_path / "spec.vdb"
-    write_vdb(path, {"density": a}, transform=spec)
+    write_vdb(path, {"density": a}, grid=spec)
     result = reference_check(tmp_path, path, {"density": a}, IJK)
     assert_matches(result, {"density": a}, spec)
     g = result["grids"]["density"]
@@ -249,19 +251,12 @@ def test_reference_transform_of_a_gridspec_and_unequal_voxels(openvdb, tmp_path)
         centre = [spec.voxel_centres("x")[i], spec.voxel_centres("y")[j], spec.voxel_centres("z")[k]]
         assert np.allclose(g["index_to_world"][n], centre, rtol=0, atol=1e-9)
 
-    odd = VolumeTransform(origin=(0.0, -10.0, 500.0), voxel_size=(10.0, 20.0, 5.0))
-    path2 = tmp_path / "odd.vdb"
-    write_vdb(path2, {"density": a}, transform=odd)
-    result = reference_check(tmp_path, path2, {"density": a}, IJK)
-    assert_matches(result, {"density": a}, odd)
-    assert result["grids"]["density"]["transform_type"] == "ScaleTranslateMap"
-
 
 def test_vdb_print_lists_grids_and_voxel_counts(tmp_path):
     _require("vdb_print", shutil.which("vdb_print") is not None)
     grids = many_grids()
     path = tmp_path / "print.vdb"
-    write_vdb(path, grids, transform=TRANSFORM)
+    write_vdb(path, grids, grid=TRANSFORM)
     proc = subprocess.run(["vdb_print", "-l", "-m", str(path)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
@@ -291,7 +286,7 @@ def test_round_trip(tmp_path, compression, half):
     if half:
         grids = {k: np.clip(v, -60000, 60000) for k, v in grids.items()}
     path = tmp_path / "rt.vdb"
-    infos = write_vdb(path, grids, transform=TRANSFORM, compression=compression, half=half,
+    infos = write_vdb(path, grids, grid=TRANSFORM, compression=compression, half=half,
                       metadata={"frame": 12, "time_s": 1.5, "scene": "fig1"})
     back, file_meta = read_vdb(path)
     assert file_meta == {"creator": "cumuliform", "frame": 12, "time_s": 1.5, "scene": "fig1"}
@@ -326,7 +321,7 @@ def write_vdb_to_memory(grids, **kw):
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "x.vdb"
-        infos = write_vdb(path, grids, transform=TRANSFORM, **kw)
+        infos = write_vdb(path, grids, grid=TRANSFORM, **kw)
         back, _ = read_vdb(path)
         for info in infos:
             assert back[info.name].active_voxels == info.active_voxels
@@ -336,7 +331,7 @@ def write_vdb_to_memory(grids, **kw):
 def test_threshold_round_trip_values(tmp_path):
     a = blobs((20, 20, 20), 4, seed=11, floor=0.0)
     path = tmp_path / "t.vdb"
-    write_vdb(path, {"density": a, "raw": a}, transform=TRANSFORM, threshold={"density": 0.1})
+    write_vdb(path, {"density": a, "raw": a}, grid=TRANSFORM, threshold={"density": 0.1})
     back, _ = read_vdb(path)
     assert np.array_equal(back["density"].dense(), np.where(np.abs(a) > 0.1, a, 0))
     assert np.array_equal(back["raw"].dense(), a)
@@ -344,7 +339,7 @@ def test_threshold_round_trip_values(tmp_path):
 
 def test_file_layout_header(tmp_path):
     path = tmp_path / "h.vdb"
-    write_vdb(path, {"density": many_grids()["single"]}, transform=TRANSFORM)
+    write_vdb(path, {"density": many_grids()["single"]}, grid=TRANSFORM)
     b = path.read_bytes()
     magic, version, major, minor, offsets = struct.unpack_from("<qIIIB", b, 0)
     assert (magic, version, offsets) == (0x56444220, 224, 1)
@@ -352,7 +347,7 @@ def test_file_layout_header(tmp_path):
     uid = b[21:57].decode("ascii")
     assert len(uid) == 36 and uid.count("-") == 4
     # a fresh UUID per file
-    write_vdb(tmp_path / "h2.vdb", {"density": many_grids()["single"]}, transform=TRANSFORM)
+    write_vdb(tmp_path / "h2.vdb", {"density": many_grids()["single"]}, grid=TRANSFORM)
     assert (tmp_path / "h2.vdb").read_bytes()[21:57] != b[21:57]
 
 
@@ -360,9 +355,9 @@ def test_grid_offsets_point_at_each_grid(tmp_path):
     """The descriptor's end position of each grid is where the next grid's descriptor starts."""
     grids = many_grids()
     path = tmp_path / "o.vdb"
-    write_vdb(path, grids, transform=TRANSFORM)
+    write_vdb(path, grids, grid=TRANSFORM)
     b = path.read_bytes()
-    r = vdb._Reader(b)
+    r = vdb_reader._Reader(b)
     r.unpack("qIIIB"), r.take(36), r.metamap()
     (n,) = r.unpack("I")
     assert n == len(grids)
@@ -392,31 +387,29 @@ def test_rejects_bad_arguments(tmp_path):
     a = np.ones((2, 2, 2), np.float32)
     path = tmp_path / "bad.vdb"
     with pytest.raises(ValueError, match="grids"):
-        write_vdb(path, {}, transform=TRANSFORM)
+        write_vdb(path, {}, grid=TRANSFORM)
     with pytest.raises(ValueError, match="3-D"):
-        write_vdb(path, {"d": np.ones((2, 2))}, transform=TRANSFORM)
+        write_vdb(path, {"d": np.ones((2, 2))}, grid=TRANSFORM)
     with pytest.raises(ValueError, match="NaN"):
-        write_vdb(path, {"d": np.full((2, 2, 2), np.nan)}, transform=TRANSFORM)
+        write_vdb(path, {"d": np.full((2, 2, 2), np.nan)}, grid=TRANSFORM)
     with pytest.raises(ValueError, match="name"):
-        write_vdb(path, {"": a}, transform=TRANSFORM)
-    with pytest.raises(ValueError, match="transform"):
-        write_vdb(path, {"d": a}, transform=(0, 0, 0))
-    with pytest.raises(ValueError, match="voxel_size"):
-        write_vdb(path, {"d": a}, transform=VolumeTransform((0, 0, 0), -1.0))
-    with pytest.raises(ValueError, match="origin"):
-        write_vdb(path, {"d": a}, transform=VolumeTransform((0, 0), 1.0))
+        write_vdb(path, {"": a}, grid=TRANSFORM)
+    with pytest.raises(ValueError, match="GridSpec"):
+        write_vdb(path, {"d": a}, grid=(0, 0, 0))
+    with pytest.raises(ValueError, match="larger than the GridSpec"):
+        write_vdb(path, {"d": a}, grid=GridSpec((0, 0, 0), 1.0, (2, 1, 2)))
     with pytest.raises(ValueError, match="compression"):
-        write_vdb(path, {"d": a}, transform=TRANSFORM, compression="blosc")
+        write_vdb(path, {"d": a}, grid=TRANSFORM, compression="blosc")
     with pytest.raises(ValueError, match="half"):
-        write_vdb(path, {"d": a}, transform=TRANSFORM, half=["nope"])
+        write_vdb(path, {"d": a}, grid=TRANSFORM, half=["nope"])
     with pytest.raises(ValueError, match="float16"):
-        write_vdb(path, {"d": a * 1e6}, transform=TRANSFORM, half=True)
+        write_vdb(path, {"d": a * 1e6}, grid=TRANSFORM, half=True)
     with pytest.raises(ValueError, match="threshold"):
-        write_vdb(path, {"d": a}, transform=TRANSFORM, threshold=-1)
+        write_vdb(path, {"d": a}, grid=TRANSFORM, threshold=-1)
     with pytest.raises(ValueError, match="grid_class"):
-        write_vdb(path, {"d": a}, transform=TRANSFORM, grid_class="cloud")
+        write_vdb(path, {"d": a}, grid=TRANSFORM, grid_class="cloud")
     with pytest.raises(ValueError, match="metadata"):
-        write_vdb(path, {"d": a}, transform=TRANSFORM, metadata={"x": object()})
+        write_vdb(path, {"d": a}, grid=TRANSFORM, metadata={"x": object()})
     assert not path.exists()
     assert list(tmp_path.iterdir()) == []
 
@@ -436,18 +429,18 @@ def test_failure_mid_write_leaves_no_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(vdb, "_write_grid", failing)
     with pytest.raises(OSError, match="disk full"):
-        write_vdb(path, grids, transform=TRANSFORM)
+        write_vdb(path, grids, grid=TRANSFORM)
     assert not path.exists()
     assert list(path.parent.iterdir()) == []  # no temp file either
 
     # an existing file is left as it was
     monkeypatch.setattr(vdb, "_write_grid", real)
-    write_vdb(path, {"density": grids["single"]}, transform=TRANSFORM)
+    write_vdb(path, {"density": grids["single"]}, grid=TRANSFORM)
     before = path.read_bytes()
     calls.clear()
     monkeypatch.setattr(vdb, "_write_grid", failing)
     with pytest.raises(OSError):
-        write_vdb(path, grids, transform=TRANSFORM)
+        write_vdb(path, grids, grid=TRANSFORM)
     assert path.read_bytes() == before
     assert sorted(p.name for p in path.parent.iterdir()) == ["frame_0001.vdb"]
 
@@ -459,7 +452,7 @@ def test_sparse_cloud_is_small_and_quick(tmp_path):
     a = blobs((64, 128, 128), 12, seed=2, floor=0.2)
     path = tmp_path / "cloud.vdb"
     t0 = time.perf_counter()
-    infos = write_vdb(path, {"density": a}, transform=TRANSFORM)
+    infos = write_vdb(path, {"density": a}, grid=TRANSFORM)
     elapsed = time.perf_counter() - t0
     n = np.count_nonzero(a)
     assert infos[0].active_voxels == n
@@ -476,7 +469,7 @@ def test_other_dtypes_are_stored_as_float32(tmp_path):
     b = np.zeros((3, 4, 5), np.int16)
     b[0, 0, 0] = 7
     path = tmp_path / "d.vdb"
-    write_vdb(path, {"a": a, "b": b}, transform=TRANSFORM)
+    write_vdb(path, {"a": a, "b": b}, grid=TRANSFORM)
     back, _ = read_vdb(path)
     assert back["a"].dense().dtype == np.float32
     assert np.array_equal(back["a"].dense(), a.astype(np.float32))

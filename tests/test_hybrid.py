@@ -23,7 +23,7 @@ def test_presets_reproduce_table_1_within_25_percent(simulations, name):
     final = int(sim.genealogy.cloud_counts[-1].sum())
     assert final == pytest.approx(TABLE_1[name], rel=0.25)
     # and the mapping evaluates to exactly that many particles
-    assert len(sim.cloud_particles(sim.steps).positions) == final
+    assert len(sim.step(sim.steps).positions) == final
 
 
 def test_fig9_is_sparse(simulations):
@@ -47,6 +47,6 @@ def test_vapour_and_condensation_particles_api(simulations):
     positions, condensed = sim.vapour_particles(420)
     assert positions.shape == (sim.record.n_particles, 3)
     assert condensed.sum() == sim.step_counts()["condensation_particles"][420]
-    frame = sim.cloud_particles(420)
+    frame = sim.step(420)
     assert frame.positions.dtype == np.float32
     assert set(np.unique(frame.level)) <= set(range(1, sim.scene.mapping.max_level + 1))

@@ -97,7 +97,7 @@ def test_eq14_cloud_counts_equal_the_evaluated_frames(world):
     _, _, record, frames, params, g = world
     mapper = CloudMapper(g, record, frames)
     for t in (record.first_condensation_step, 400, STEPS):
-        frame = mapper.cloud_particles(t)
+        frame = mapper.step(t)
         np.testing.assert_array_equal(frame.count_per_level(params.max_level), g.cloud_counts[t])
         # eq. (14) by hand: sum over copies of Nf(A (t - t0))
         live = g.t0 <= t
@@ -135,7 +135,7 @@ def test_eq10_eq11_positions_by_hand(world):
     checked_fractional = 0
     for c in (0, g.n_copies // 2, g.n_copies - 1):
         t = int(g.t0[c]) + 3  # mid-animation: s = 3 A is fractional
-        frame = mapper.cloud_particles(t)
+        frame = mapper.step(t)
         k = int(np.flatnonzero(frame.copies == c)[0])
         s = min(float(g.speed[c]) * (t - g.t0[c]), frames.n_frames - 1)
         f0 = int(math.floor(s)); f1 = min(f0 + 1, frames.n_frames - 1); w = s - f0
@@ -163,7 +163,7 @@ def test_level2_source_moves_with_its_parent_particle(world):
     child = int(np.flatnonzero(g.level == 2)[0])
     parent = int(g.parent[child])
     for t in (int(g.t0[child]), int(g.t0[child]) + 7, STEPS):
-        frame = mapper.cloud_particles(t)
+        frame = mapper.step(t)
         k = int(np.flatnonzero(frame.copies == parent)[0])
         particle = frame.positions[frame.offsets[k] + g.parent_particle[child]]
         np.testing.assert_allclose(source_positions(t, np.array([child]), g, record, frames)[0], particle,
@@ -182,13 +182,13 @@ def test_steps_in_any_order_equal_a_sequential_run(world):
     _, _, record, frames, _, g = world
     mapper = CloudMapper(g, record, frames)
     steps = list(range(record.first_condensation_step - 2, STEPS + 1, 7))
-    sequential = {t: mapper.cloud_particles(t).positions.copy() for t in steps}
+    sequential = {t: mapper.step(t).positions.copy() for t in steps}
     shuffled = np.random.default_rng(0).permutation(steps)
-    buffer = np.empty(3 * mapper.max_count(), np.float32)
+    buffers = mapper.buffers()
     for t in shuffled:
-        np.testing.assert_array_equal(mapper.cloud_particles(int(t), out=buffer).positions, sequential[t])
+        np.testing.assert_array_equal(mapper.step(int(t), buffers).positions, sequential[t])
     # and a fresh mapper asked for one step alone
-    alone = CloudMapper(g, record, frames).cloud_particles(steps[-3])
+    alone = CloudMapper(g, record, frames).step(steps[-3])
     np.testing.assert_array_equal(alone.positions, sequential[steps[-3]])
 
 
@@ -215,13 +215,15 @@ def test_literal_rule_multiplies_counts_and_is_refused_past_the_cap(world, monke
 
 def test_cloud_frame_ids_and_levels(world):
     _, _, record, frames, _, g = world
-    frame = CloudMapper(g, record, frames).cloud_particles(STEPS)
+    frame = CloudMapper(g, record, frames).step(STEPS)
     assert frame.positions.dtype == np.float32
     ids = frame.copy_id
     assert ids.shape == (len(frame.positions),)
     np.testing.assert_array_equal(frame.level, g.level[ids])
+    np.testing.assert_array_equal(frame.age, ((STEPS - g.t0[ids]) * frames.frame_dt_s).astype(np.float32))
+    assert frame.field("weights") is frame.weights  # computed once, kept
     with pytest.raises(ValueError, match="outside"):
-        CloudMapper(g, record, frames).cloud_particles(STEPS + 1)
+        CloudMapper(g, record, frames).step(STEPS + 1)
 
 
 def test_cloud_water_follows_the_primitive_particle(world):
@@ -229,8 +231,8 @@ def test_cloud_water_follows_the_primitive_particle(world):
     mapper = CloudMapper(g, record, frames)
     c = g.n_copies - 1
     t = int(g.t0[c]) + 2
-    frame = mapper.cloud_particles(t)
-    water = mapper.cloud_water(frame)
+    frame = mapper.step(t)
+    water = frame.cloud_water
     k = int(np.flatnonzero(frame.copies == c)[0])
     s = float(g.speed[c]) * 2
     f0 = int(math.floor(s)); f1 = min(f0 + 1, frames.n_frames - 1); w = s - f0

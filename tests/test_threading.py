@@ -10,7 +10,8 @@ import threading
 import numpy as np
 import numba
 import cumuliform
-from cumuliform.volume import GridSpec, splat
+from cumuliform.grid import GridSpec
+from cumuliform.volume import splat
 
 def work():
     grid = GridSpec(np.zeros(3), 1.0, (16, 16, 16))

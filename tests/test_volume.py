@@ -1,14 +1,13 @@
 """Volume stage: grids, the trilinear splat against a NumPy reference, conservation, threads; weights of a frame."""
 
-from types import SimpleNamespace
 
 import numba
 import numpy as np
 import pytest
 
-from cumuliform.mapping import CloudFrame
-from cumuliform.volume import (DEFAULT_MAX_VOXELS, FrameBuffers, GridSpec, SplatWorkspace, animation_grid,
-                               frame_density, particle_weights, sample_steps, splat, splat_with_loss)
+from cumuliform.cloudstep import CloudStep
+from cumuliform.grid import DEFAULT_MAX_VOXELS, GridSpec
+from cumuliform.volume import SplatWorkspace, sample_steps, splat, splat_with_loss, step_density
 
 # A voxel of 2 m (a power of two) and integer origin: voxel centres and faces are exact in float32 and float64, so
 # particles placed on them are exactly there for the kernel and for the reference alike.
@@ -230,24 +229,22 @@ def test_sample_steps_spreads_evenly_and_keeps_the_last():
     assert sample_steps([30, 10, 20], samples=2) == [10, 30] and sample_steps(range(9), samples=1) == [8]
 
 
-# --- weights of a frame (no simulation needed) ------------------------------------------------------------------
+# --- weights of a step (no simulation needed) -------------------------------------------------------------------
 
 
-def test_particle_weights_scale_with_the_copy_volume_r_cubed():
+def test_step_weights_scale_with_the_copy_volume_r_cubed():
     sizes = np.array([1.0, 0.5, 1.5, 0.0], np.float32)
     counts = np.array([3, 2, 4, 1])
     offsets = np.concatenate([[0], np.cumsum(counts)])
-    frame = CloudFrame(step=7, positions=np.zeros((counts.sum(), 3), np.float32), copies=np.array([0, 1, 2, 3]),
-                       offsets=offsets, genealogy=SimpleNamespace(size=sizes))
-    sim = SimpleNamespace(primitive=SimpleNamespace(params={"spacing_m": 50.0}))
     water = np.full(counts.sum(), 2e-3, np.float32)
-    weights = particle_weights(sim, frame, water)
+    step = CloudStep(7, 10.0, np.zeros((counts.sum(), 3), np.float32), np.arange(4), offsets,
+                     np.ones(4, np.int8), sizes, np.zeros(4, np.int32), 50.0,
+                     {"cloud_water": lambda s, out: water})
+    weights = step.weights
     expected = 2e-3 * np.repeat(sizes.astype(np.float64), counts) ** 3 * 50.0 ** 3
     np.testing.assert_allclose(weights, expected, rtol=1e-6)
     assert weights[3] * 8 == weights[0] and weights[-1] == 0.0  # R = 0.5: an eighth; R = 0: nothing
-    in_place = particle_weights(sim, frame, water, out=water)
-    assert np.shares_memory(in_place, water)
-    np.testing.assert_array_equal(in_place, weights)
+    np.testing.assert_array_equal(step.cloud_water, water)  # the water stays: weights have their own array
 
 
 # --- with a real simulation (the fig6 preset on the session's default primitive) --------------------------------
@@ -261,54 +258,55 @@ def fig6(default_primitive_set):
     return HybridSimulation.build(load_scene("fig6"), primitive=default_primitive_set)
 
 
-def test_animation_grid_holds_every_cloudy_particle_and_frame_density_conserves_the_weights(fig6):
+def _grid(sim, steps, max_voxels=DEFAULT_MAX_VOXELS):
+    from cumuliform.frames import simulation_grid
+
+    return simulation_grid(sim, list(steps), max_voxels)
+
+
+def test_animation_grid_holds_every_cloudy_particle_and_step_density_conserves_the_weights(fig6):
     sim = fig6
-    grid = animation_grid(sim, max_voxels=500_000)
+    grid = _grid(sim, range(sim.steps + 1), max_voxels=500_000)
     assert grid.n_voxels <= 500_000 and grid.origin[2] <= 0.0
-    buffers = FrameBuffers.for_simulation(sim)
+    buffers = sim.step_buffers()
+    workspace = SplatWorkspace(2, grid.n_voxels)
     for step in (sim.steps, sim.steps - 37):  # the last step (sampled) and one that was not sampled
-        frame = sim.cloud_particles(step)
-        weights = particle_weights(sim, frame)
-        cloudy = frame.positions[weights > 0]
+        cloud = sim.step(step)
+        cloudy = cloud.positions[cloud.weights > 0]
         assert len(cloudy) > 0 and grid.contains(cloudy).all()
-        result = frame_density(sim, step, grid, threads=2, buffers=buffers)
-        total = float(weights.sum(dtype=np.float64))
+        result = step_density(sim.step(step, buffers), grid, threads=2, workspace=workspace)
+        total = float(cloud.weights.sum(dtype=np.float64))
         assert result.lost <= 1e-9 * total  # the margin keeps every particle's cube inside
         assert float(result.density.sum(dtype=np.float64)) * grid.voxel_volume == pytest.approx(total, rel=1e-5)
         # reused buffers give the bytes of a fresh evaluation
-        np.testing.assert_array_equal(result.density, splat(frame.positions, weights, grid, threads=2))
+        np.testing.assert_array_equal(result.density, splat(cloud.positions, cloud.weights, grid, threads=2))
 
 
-def test_particle_weights_of_a_frame_are_water_times_r_cubed_times_the_spacing_cubed(fig6):
+def test_step_weights_are_water_times_r_cubed_times_the_spacing_cubed(fig6):
     sim = fig6
-    frame = sim.cloud_particles(sim.steps)
-    water = sim.mapper.cloud_water(frame).copy()
-    radius = np.repeat(sim.genealogy.size[frame.copies].astype(np.float64), np.diff(frame.offsets))
+    cloud = sim.step(sim.steps)
+    radius = np.repeat(sim.genealogy.size[cloud.copies].astype(np.float64), np.diff(cloud.offsets))
     spacing = sim.primitive.params["spacing_m"]
-    np.testing.assert_allclose(particle_weights(sim, frame), water * radius ** 3 * spacing ** 3, rtol=1e-6)
+    np.testing.assert_allclose(cloud.weights, cloud.cloud_water * radius ** 3 * spacing ** 3, rtol=1e-6)
 
 
-def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(default_primitive_set):
-    from cumuliform.hybrid import HybridSimulation
-    from cumuliform.scene import load_scene
-    from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density, mapped_particle_spacing
-
-    sim = HybridSimulation.build(load_scene("fig6"), primitive=default_primitive_set)
-    grid = animation_grid(sim, [420, sim.steps])
-    spacing = mapped_particle_spacing(sim)
+def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(fig6, default_primitive_set):
+    sim = fig6
+    grid = _grid(sim, [420, sim.steps])
+    spacing = sim.mapped_particle_spacing()
     assert grid.voxel_size >= spacing * (1 - 1e-6)
     assert 10.0 < spacing < 80.0
-    ceiling = cloud_water_ceiling(sim)
+    ceiling = sim.max_cloud_water()
     assert ceiling == pytest.approx(float(np.nanmax(default_primitive_set.cloud_water[-1])))
-    free = frame_density(sim, sim.steps, grid).density
-    clipped = frame_density(sim, sim.steps, grid, ceiling=ceiling).density
+    free = step_density(sim.step(sim.steps), grid).density
+    clipped = step_density(sim.step(sim.steps), grid, ceiling=ceiling).density
     assert free.max() > ceiling  # overlapping copies add up ...
     assert clipped.max() == pytest.approx(ceiling, rel=1e-6)  # ... up to the ceiling
     np.testing.assert_array_equal(clipped[free <= ceiling], free[free <= ceiling])
 
 
 def test_weighted_mean_grid_averages_values_by_weight():
-    from cumuliform.volume import GridSpec, weighted_mean
+    from cumuliform.volume import weighted_mean
 
     grid = GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(4, 4, 4))
     centre = np.array([[1.5, 1.5, 1.5]], np.float32)  # exactly on a voxel centre

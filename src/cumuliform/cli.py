@@ -8,7 +8,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from cumuliform import __version__
@@ -122,11 +121,11 @@ def _simulate_command(args: argparse.Namespace) -> None:
     with _PhaseBars(args.quiet) as progress:
         sim = HybridSimulation.build(scene, progress=progress)
     started = time.perf_counter()
-    buffer = np.empty(3 * sim.mapper.max_count(), np.float32)
+    buffers = sim.step_buffers()
     for t in tqdm(range(sim.steps + 1), desc="cloud particles", unit="step", disable=args.quiet):
-        frame = sim.cloud_particles(t, out=buffer)
-        if len(frame.positions) != sim.mapper.count(t):
-            raise RuntimeError(f"step {t}: evaluated {len(frame.positions)} particles, genealogy says {sim.mapper.count(t)}")
+        cloud = sim.step(t, buffers)
+        if cloud.n_particles != sim.mapper.count(t):
+            raise RuntimeError(f"step {t}: evaluated {cloud.n_particles} particles, genealogy says {sim.mapper.count(t)}")
     sim.timings_s["cloud_particles_all_steps"] = time.perf_counter() - started
     stats = run_stats(sim)
     stats["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -176,21 +175,25 @@ def _render_overrides(args: argparse.Namespace, params):
 
 def _run_command(args: argparse.Namespace) -> None:
     from cumuliform.cluster import ClusterError, ClusterOptions
+    from cumuliform.export.base import OutputError
+    from cumuliform.export.registry import choose_outputs, option_flags
     from cumuliform.outputs import OutputFolderError
-    from cumuliform.run import VDB_GRIDS, MemoryBudgetError, check_exports, run_scene
+    from cumuliform.run import MemoryBudgetError, RunOptions, run_scene
 
     try:
         scene = load_scene(args.scene)
     except SceneError as error:
         raise CommandError(str(error)) from None
     params = _render_overrides(args, scene.render)
+    names = [k.strip() for k in args.export.split(",") if k.strip()] if args.export else []
+    if args.exr:
+        names.append("exr")
     try:
-        exports = check_exports([k.strip() for k in args.export.split(",") if k.strip()] if args.export else [])
-    except ValueError as error:
-        raise CommandError(f"--export: {error}") from None
-    vdb_grids = ["density", *[g.strip() for g in (args.vdb_grids or "").split(",") if g.strip() and g != "density"]]
-    if any(g not in VDB_GRIDS for g in vdb_grids):
-        raise CommandError(f"--vdb-grids {args.vdb_grids!r}: expected a comma list of {', '.join(VDB_GRIDS)}")
+        values = {option.name: getattr(args, option.name) for _, option in option_flags()
+                  if getattr(args, option.name) is not None}
+        outputs = tuple(choose_outputs(names, values))
+    except OutputError as error:
+        raise CommandError(str(error)) from None
     max_memory = _parse_bytes(args.max_memory) if args.max_memory else None
     if args.workers and args.scheduler:
         raise CommandError("--workers and --scheduler: choose one (local workers, or an existing Dask cluster)")
@@ -199,19 +202,19 @@ def _run_command(args: argparse.Namespace) -> None:
     cluster = (ClusterOptions(workers=args.workers, scheduler=args.scheduler,
                               threads_per_worker=args.threads_per_worker)
                if args.workers or args.scheduler else None)
+    options = RunOptions(render=params, outputs=outputs, gif=not args.no_gif, overwrite=args.overwrite,
+                         max_memory=max_memory, cluster=cluster)
     with _PhaseBars(args.quiet) as progress:
         try:
-            outputs = run_scene(scene, args.out, params=params, exr=args.exr, gif=not args.no_gif, exports=exports,
-                                half_vdb=args.half, vdb_grids=vdb_grids, overwrite=args.overwrite,
-                                progress=progress, max_memory=max_memory, cluster=cluster)
+            outputs_made = run_scene(scene, args.out, options, progress=progress)
         except (MemoryBudgetError, OutputFolderError, ClusterError) as error:
             raise CommandError(str(error)) from None
     if not args.quiet:
-        stats = outputs.stats
+        stats = outputs_made.stats
         r = stats["render"]
         print(f"{scene.name}: {stats['cloud_particles']:,} cloud particles at step {scene.steps}; "
               f"{r['frames']} frames ({r['rendered_now']} rendered now, {r['resumed']} kept from an earlier run)")
-        print(f"wrote {outputs.video}, {outputs.contact_sheet}, {Path(args.out) / 'frames'}/, "
+        print(f"wrote {outputs_made.video}, {outputs_made.contact_sheet}, {Path(args.out) / 'frames'}/, "
               f"{Path(args.out) / 'stats.json'}")
 
 
@@ -232,6 +235,18 @@ def _parse_bytes(text: str) -> int:
 def _ensure_dir(path: Path) -> Path:
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def _output_option(option):
+    """An output option's argparse type: its own parser, with its one-line error."""
+    from cumuliform.export.base import OutputError
+
+    def parse(text: str):
+        try:
+            return option.parse(text)
+        except OutputError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+    return parse
 
 
 def _int_at_least(minimum: int):
@@ -258,6 +273,8 @@ def _scene_command(commands, name: str, handler, help_text: str, description: st
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from cumuliform.export.registry import ALWAYS, OUTPUTS, option_flags
+
     parser = argparse.ArgumentParser(prog="cumuliform", description=__doc__)
     parser.add_argument("--version", action="version", version=f"cumuliform {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -295,13 +312,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--renderer", choices=("builtin", "mitsuba"),
                      help="builtin (fast, default) or mitsuba (path traced, multiple scattering: final quality)")
     run.add_argument("--spp", type=_int_at_least(1), help="samples per pixel of the mitsuba renderer (default 64)")
-    run.add_argument("--exr", action="store_true", help="also write float OpenEXR frames")
+    run.add_argument("--exr", action="store_true", help="also write float OpenEXR frames (same as --export exr)")
     run.add_argument("--export", metavar="KINDS",
-                     help="comma list of vdb (OpenVDB density per frame), ply, npz (particle caches per frame), "
-                          "usd (one time-sampled USD points file), e.g. --export vdb,ply")
-    run.add_argument("--half", action="store_true", help="store OpenVDB grids as half floats")
-    run.add_argument("--vdb-grids", metavar="GRIDS",
-                     help="extra OpenVDB grids beside density: level (mean recursion level), temperature (K)")
+                     help="comma list of " + "; ".join(f"{name}: {cls.help}" for name, cls in OUTPUTS.items()
+                                                       if name not in ALWAYS))
+    for output, option in option_flags():
+        if option.parse is None:
+            run.add_argument(option.flag, dest=option.name, action="store_true", default=None,
+                             help=f"{option.help} ({output} export)")
+        else:
+            run.add_argument(option.flag, dest=option.name, type=_output_option(option), metavar=option.name.upper(),
+                             help=f"{option.help} ({output} export)")
     run.add_argument("--overwrite", action="store_true", help="redo frames and exports already on disk")
     run.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
     run.add_argument("--max-memory", metavar="SIZE",

@@ -22,7 +22,7 @@ import numba
 
 from cumuliform import __version__
 from cumuliform._threading import KERNEL_LOCK
-from cumuliform.frames import FRAME_FORMAT_VERSION, FrameJob, frame_file
+from cumuliform.frames import FRAME_FORMAT_VERSION, FrameJob
 
 FrameDone = Callable[[int, dict[str, bytes], dict[str, float]], None]
 """on_done(step, files (name relative to the output folder -> bytes), timings in seconds)."""
@@ -69,15 +69,15 @@ threshold: every frame's large arrays are then mapped fresh and their pages faul
 1280x720: 1.62 s a frame instead of 1.50 s. Local workers start without it (docs/cluster.md for other clusters)."""
 
 
-def compute_frame(job: FrameJob, step: int, kinds: list[str],
+def compute_frame(job: FrameJob, step: int, names: list[str],
                   numba_threads: int | None) -> tuple[dict[str, bytes], dict[str, float]]:
     """The Dask task: the files of one frame, as bytes, and the seconds it spent per part."""
     with KERNEL_LOCK:  # a worker with several Dask threads takes frames one after another
         if numba_threads:
             numba.set_num_threads(min(numba_threads, numba.config.NUMBA_NUM_THREADS))
         with tempfile.TemporaryDirectory(prefix="cumuliform-frame-") as temp:
-            timings = job.write(step, kinds, Path(temp))
-            files = {name: (Path(temp) / name).read_bytes() for name in (frame_file(k, step) for k in kinds)}
+            timings = job.write(step, names, Path(temp))
+            files = {name: (Path(temp) / name).read_bytes() for name in job.files(step, names)}
     return files, timings
 
 

@@ -1,16 +1,17 @@
-"""One frame's work, the unit a run spreads over processes and machines: particles, splat, render, files.
+"""One frame's work, the unit a run spreads over processes and machines: one step, one splat, one picture, files.
 
 A ``FrameJob`` holds all that a frame needs (the simulation with its primitive, the animation's grid, the render
-settings, the export options); it is pickled once per worker, and ``write`` makes the chosen files of one step in
-a folder. It needs nothing else from the process that planned the run, so any process can compute any frame in
-any order with the same bytes: the splat's sums have no order (``cumuliform.volume``), the renderer's pixels do not
-depend on the thread count, and the PNG, OpenVDB, PLY and npz writers put no dates or random ids in their files.
+settings with the camera and lights built once, the chosen outputs); it is pickled once per worker, and ``write``
+makes the chosen outputs' files of one step in a folder. For one frame the step's particles are evaluated once,
+its weights splatted once and its picture rendered once, whatever the outputs (``FrameEvaluation``). It needs
+nothing else from the process that planned the run, so any process can compute any frame in any order with the
+same bytes: the splat's sums have no order (``cumuliform.volume``), the renderer's pixels do not depend on the
+thread count, and the writers put no dates or random ids in their files.
 """
 
 from __future__ import annotations
 
 import time
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,35 +19,78 @@ from typing import Any
 import numba
 import numpy as np
 
-from cumuliform.export import write_exr, write_png
-from cumuliform.export.particles import particle_attributes, write_npz, write_ply
-from cumuliform.export.vdb import write_vdb
+from cumuliform.cloudstep import CloudStep, StepBuffers
+from cumuliform.export.base import FrameSizes, Output
+from cumuliform.grid import GridSpec
 from cumuliform.hybrid import HybridSimulation
-from cumuliform.render import render, tonemap
+from cumuliform.render import tonemap
+from cumuliform.render.registry import RENDERERS, Lights
+from cumuliform.render.camera import Camera
 from cumuliform.render.params import RenderParams
-from cumuliform.volume import (FrameBuffers, GridSpec, frame_density, particle_weights, splat, weighted_mean)
+from cumuliform.volume import SplatWorkspace, animation_grid, sample_steps, splat_with_loss, weighted_mean
 
 FRAME_FORMAT_VERSION = 4
 """Bumped when a change to simulation or rendering changes the pictures, so old frames are not reused."""
 
-FRAME_KINDS = ("png", "exr", "vdb", "ply", "npz")
-"""Files a frame can have: the picture (PNG, and OpenEXR with --exr), OpenVDB density, PLY and npz particles."""
-
-VDB_GRIDS = ("density", "level", "temperature")
-"""Grids an OpenVDB export may hold: cloud water (kg/kg), and the cloud-water-weighted mean recursion level and
-temperature (K) of each voxel."""
+DENSITY_GRIDS = 2
+"""Grids of 4 bytes per voxel a frame holds: the weights' splat and the density capped from it."""
 
 
-def frame_file(kind: str, step: int) -> str:
-    """The file of ``kind`` for ``step``, relative to the output folder: frames/frame_00430.png|exr,
-    exports/density_00430.vdb, exports/particles_00430.ply|npz."""
-    if kind in ("png", "exr"):
-        return f"frames/frame_{step:05d}.{kind}"
-    if kind == "vdb":
-        return f"exports/density_{step:05d}.vdb"
-    if kind in ("ply", "npz"):
-        return f"exports/particles_{step:05d}.{kind}"
-    raise ValueError(f"unknown frame file kind {kind!r}: expected one of {', '.join(FRAME_KINDS)}")
+def simulation_grid(sim: HybridSimulation, steps: list[int], max_voxels: int) -> GridSpec:
+    """The one grid of an animation of ``sim`` over ``steps`` (``volume.animation_grid`` on a few of them)."""
+    buffers = sim.step_buffers()
+    return animation_grid((sim.step(t, buffers) for t in sample_steps(steps)), sim.mapped_particle_spacing(),
+                          sim.footprint(), max_voxels=max_voxels)
+
+
+class FrameEvaluation:
+    """One frame's shared work, each part done on first request: the density grid, the picture. Implements
+    ``cumuliform.export.base.Frame`` for the outputs; ``timings`` says where the time went."""
+
+    def __init__(self, job: FrameJob, cloud: CloudStep, threads: int, workspace: SplatWorkspace,
+                 grids: tuple[np.ndarray, np.ndarray]) -> None:
+        self.job = job
+        self.cloud = cloud
+        self.grid = job.grid
+        self.scene_name = job.sim.scene.name
+        self.run_id = job.run_id
+        self.threads = threads
+        self._workspace = workspace
+        self._grids = grids
+        self._splat: np.ndarray | None = None
+        self._density: np.ndarray | None = None
+        self._hdr: np.ndarray | None = None
+        self.timings = {"splat": 0.0, "render": 0.0}
+
+    def weight_splat(self) -> np.ndarray:
+        if self._splat is None:
+            started = time.perf_counter()
+            self._splat = splat_with_loss(self.cloud.positions, self.cloud.weights, self.grid, self.threads,
+                                          self._grids[0], self._workspace).density
+            self.timings["splat"] += time.perf_counter() - started
+        return self._splat
+
+    def density(self) -> np.ndarray:
+        if self._density is None:
+            self._density = np.minimum(self.weight_splat(), np.float32(self.job.ceiling), out=self._grids[1])
+        return self._density
+
+    def mean(self, values: np.ndarray) -> np.ndarray:
+        return weighted_mean(self.cloud.positions, self.cloud.weights, values, self.grid, self.threads,
+                             self._workspace, total=self.weight_splat())
+
+    def hdr(self) -> np.ndarray:
+        if self._hdr is None:
+            density = self.density()
+            started = time.perf_counter()
+            job = self.job
+            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, job.camera, job.lights,
+                                                              job.params, self.threads, self.cloud.step)
+            self.timings["render"] += time.perf_counter() - started
+        return self._hdr
+
+    def rgb8(self) -> np.ndarray:
+        return tonemap(self.hdr(), self.job.params.exposure)
 
 
 @dataclass
@@ -54,95 +98,56 @@ class FrameJob:
     sim: HybridSimulation
     grid: GridSpec
     params: RenderParams
-    ceiling: float
-    """Cloud water ceiling of the density grid (``cloud_water_ceiling``)."""
+    outputs: tuple[Output, ...]
     run_id: str
     """The run's fingerprint: with the step it names each OpenVDB file (its UUID), the same in every rerun."""
-    half_vdb: bool = False
-    vdb_grids: tuple[str, ...] = ("density",)
-    _buffers: FrameBuffers | None = field(default=None, repr=False, compare=False)
-    _density: np.ndarray | None = field(default=None, repr=False, compare=False)
+    ceiling: float
+    """The most cloud water a voxel may hold (``HybridSimulation.max_cloud_water``)."""
+    camera: Camera = field(init=False)
+    lights: Lights = field(init=False)
+    _buffers: StepBuffers | None = field(default=None, repr=False, compare=False)
+    _workspace: SplatWorkspace | None = field(default=None, repr=False, compare=False)
+    _grids: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        unknown = [g for g in self.vdb_grids if g not in VDB_GRIDS]
-        if unknown or "density" not in self.vdb_grids:
-            raise ValueError(f"vdb grids {list(self.vdb_grids)!r}: expected density plus any of "
-                             f"{', '.join(VDB_GRIDS[1:])}")
+        self.camera = self.params.camera(self.grid)
+        self.lights = self.params.lights()
+
+    @classmethod
+    def for_steps(cls, sim: HybridSimulation, steps: list[int], params: RenderParams, outputs: tuple[Output, ...],
+                  run_id: str) -> FrameJob:
+        """The job of an animation of ``sim`` over ``steps``: its grid, and the cloud-water ceiling of its
+        primitive."""
+        grid = simulation_grid(sim, steps, params.max_voxels)
+        return cls(sim, grid, params, tuple(outputs), run_id, sim.max_cloud_water())
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        state["_buffers"] = state["_density"] = None  # per-process memory, made again where the job lands
+        state["_buffers"] = state["_workspace"] = state["_grids"] = None  # per-process memory, made where it lands
         return state
 
-    def options(self, kind: str) -> str:
-        """The settings besides scene and [render] that change a file of ``kind`` (for the manifest)."""
-        if kind == "vdb":
-            return f"grids={','.join(self.vdb_grids)};half={self.half_vdb}"
-        return ""
+    def output(self, name: str) -> Output:
+        return next(o for o in self.outputs if o.name == name)
 
-    def write(self, step: int, kinds: list[str], folder: Path) -> dict[str, float]:
-        """Write the ``kinds`` of files of ``step`` under ``folder`` (at ``frame_file`` paths, atomically); returns
+    def files(self, step: int, names: list[str]) -> list[str]:
+        return [file for name in names for file in self.output(name).files(step)]
+
+    def sizes(self) -> FrameSizes:
+        return FrameSizes(self.sim.max_particles(), self.grid.n_voxels, self.params.width * self.params.height)
+
+    def write(self, step: int, names: list[str], folder: Path) -> dict[str, float]:
+        """Write the files of the outputs called ``names`` for ``step`` under ``folder`` (atomically); returns
         seconds spent on "splat", "render" and "exports". Uses ``numba.get_num_threads()`` threads."""
         threads = numba.get_num_threads()
         if self._buffers is None:  # reused frame after frame: no fresh pages to fault in per frame
-            self._buffers = FrameBuffers.for_simulation(self.sim)
-            self._density = np.empty(self.grid.shape, np.float32)
-        buffers, sim, params = self._buffers, self.sim, self.params
-        timings = {"splat": 0.0, "render": 0.0, "exports": 0.0}
-        density = None
-        if {"png", "exr", "vdb"} & set(kinds):
-            started = time.perf_counter()
-            density = frame_density(sim, step, self.grid, threads, buffers, out=self._density,
-                                    ceiling=self.ceiling).density
-            timings["splat"] = time.perf_counter() - started
-        if {"png", "exr"} & set(kinds):
-            started = time.perf_counter()
-            hdr = self._render(density, step, threads)
-            timings["render"] = time.perf_counter() - started
-            if "png" in kinds:
-                write_png(folder / frame_file("png", step), tonemap(hdr, params.exposure))
-            if "exr" in kinds:
-                write_exr(folder / frame_file("exr", step), hdr)
+            self._buffers = self.sim.step_buffers()
+            self._grids = (np.empty(self.grid.shape, np.float32), np.empty(self.grid.shape, np.float32))
+        if self._workspace is None or self._workspace.threads != threads:
+            self._workspace = None  # release the old grids before allocating new ones
+            self._workspace = SplatWorkspace(threads, self.grid.n_voxels)
         started = time.perf_counter()
-        if "vdb" in kinds:
-            write_vdb(folder / frame_file("vdb", step), self._vdb_grids(step, density, threads), transform=self.grid,
-                      half=self.half_vdb, metadata={"scene": sim.scene.name, "step": int(step)},
-                      file_uuid=uuid.uuid5(uuid.NAMESPACE_URL, f"cumuliform:{self.run_id}:{step}"))
-        if "ply" in kinds or "npz" in kinds:
-            frame = sim.cloud_particles(step, out=buffers.positions)
-            attributes = particle_attributes(sim, frame, sim.mapper.cloud_water(frame, out=buffers.water))
-            if "ply" in kinds:
-                write_ply(folder / frame_file("ply", step), attributes,
-                          comments=(f"cumuliform scene {sim.scene.name}, step {step}",))
-            if "npz" in kinds:
-                write_npz(folder / frame_file("npz", step), attributes)
-        timings["exports"] = time.perf_counter() - started
-        return timings
-
-    def _render(self, density: np.ndarray, step: int, threads: int) -> np.ndarray:
-        """Linear HDR RGB of one frame, by the builtin renderer or by Mitsuba 3 (path traced, seeded by the step)."""
-        params = self.params
-        camera = params.camera(self.grid)
-        sun, sky, ground = params.lights()
-        settings = params.settings(threads)
-        if params.renderer == "mitsuba":
-            from cumuliform.render.mitsuba_reference import render_mitsuba
-
-            return render_mitsuba(density, self.grid, camera, sun, settings, max_depth=params.mitsuba_max_depth,
-                                  spp=params.mitsuba_spp, seed=step, sky=sky, ground=ground)
-        return render(density, self.grid, camera, sun, sky, ground, params.shading, settings)
-
-    def _vdb_grids(self, step: int, density: np.ndarray, threads: int) -> dict[str, np.ndarray]:
-        grids = {"density": density}
-        if len(self.vdb_grids) > 1:
-            sim, grid = self.sim, self.grid
-            frame = sim.cloud_particles(step, out=self._buffers.positions)
-            weights = particle_weights(sim, frame)
-            total = splat(frame.positions, weights, grid, threads)  # the weights' splat, shared by the extra grids
-            if "level" in self.vdb_grids:
-                grids["level"] = weighted_mean(frame.positions, weights, frame.level.astype(np.float32), grid,
-                                               threads, total=total)
-            if "temperature" in self.vdb_grids:
-                grids["temperature"] = weighted_mean(frame.positions, weights, sim.mapper.temperature(frame), grid,
-                                                     threads, total=total)
-        return grids
+        frame = FrameEvaluation(self, self.sim.step(step, self._buffers), threads, self._workspace, self._grids)
+        for name in names:
+            self.output(name).write(frame, folder)
+        total = time.perf_counter() - started
+        return {**frame.timings, "exports": total - sum(frame.timings.values())}

@@ -1,7 +1,8 @@
 """The hybrid simulation of a scene: density map, primitive, rising vapour, genealogy; then any step on its own.
 
-``HybridSimulation.build`` runs everything random once (cheap); ``cloud_particles(t)`` then evaluates one step
-from the recorded genealogy, so steps can be computed in any order or in parallel.
+``HybridSimulation.build`` runs everything random once (cheap); ``step(t)`` then evaluates one step from the
+recorded genealogy as a ``CloudStep``, the value the volume, render and export stages take, so steps can be
+computed in any order or in parallel.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cumuliform.atmosphere import VapourRecord, simulate
-from cumuliform.mapping import CloudFrame, CloudMapper, Genealogy, PrimitiveFrames, build_genealogy
+from cumuliform.cloudstep import CloudStep, StepBuffers
+from cumuliform.mapping import CloudMapper, Genealogy, PrimitiveFrames, build_genealogy
 from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.primitive_set import PrimitiveSet
 from cumuliform.scene import Scene
@@ -72,9 +74,43 @@ class HybridSimulation:
     def steps(self) -> int:
         return self.scene.steps
 
-    def cloud_particles(self, t: int, out: np.ndarray | None = None) -> CloudFrame:
-        """Cloud particles at step t: float32 positions, plus copy id and recursion level per particle."""
-        return self.mapper.cloud_particles(t, out)
+    def step(self, t: int, buffers: StepBuffers | None = None) -> CloudStep:
+        """Cloud particles at step t, with their fields on request; ``buffers`` (``step_buffers()``) are reused
+        from step to step."""
+        return self.mapper.step(t, buffers)
+
+    def step_buffers(self) -> StepBuffers:
+        return self.mapper.buffers()
+
+    def max_particles(self) -> int:
+        """Cloud particles of the busiest step."""
+        return self.mapper.max_count()
+
+    @property
+    def nbytes(self) -> int:
+        """What the simulation holds: vapour record, genealogy, the primitive's frames (memory-mapped)."""
+        primitive = self.primitive
+        return int(self.record.nbytes + self.genealogy.nbytes + primitive.positions.nbytes
+                   + primitive.cloud_water.nbytes + primitive.temperature.nbytes)
+
+    def mapped_particle_spacing(self) -> float:
+        """The typical distance between neighbouring cloud particles: the primitive's spacing times the median copy
+        size R (copies scale the primitive by R)."""
+        sizes = self.genealogy.size
+        return self.mapper.primitive.spacing_m * (float(np.median(sizes)) if sizes.size else 1.0)
+
+    def max_cloud_water(self) -> float:
+        """The primitive's largest cloud water (kg/kg): the most a voxel may hold where copies overlap."""
+        water = self.primitive.cloud_water
+        return float(np.nanmax(water[-1])) if water.size else 0.0
+
+    def footprint(self) -> tuple[np.ndarray, np.ndarray]:
+        """World (lo, hi) of the density map's ground, from the ground to the top of the primitive's last frame."""
+        ny, nx = self.density.shape
+        cell = self.scene.atmosphere.cell_size_m
+        last = np.asarray(self.primitive.positions[-1, :, 2])
+        top = float(np.nanmax(last)) if np.isfinite(last).any() else 1000.0
+        return np.array([0.0, 0.0, 0.0]), np.array([nx * cell, ny * cell, max(top, 1.0)])
 
     def vapour_particles(self, t: int) -> tuple[np.ndarray, np.ndarray]:
         """Positions (n, 3) of all water-vapour particles at step t, and which of them have condensed."""

@@ -16,13 +16,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numba import njit, prange
 
 from cumuliform.atmosphere import VapourRecord
+from cumuliform.cloudstep import CloudStep, StepBuffers
+from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import PrimitiveSet, growth_curves
 from cumuliform.validation import check
 
@@ -112,14 +114,17 @@ class PrimitiveFrames:
     anchor: np.ndarray  # (3,) float32
     cloud_water: np.ndarray | None = None  # (F, N) float32 kg/kg (memory-mapped), for rendering density
     temperature: np.ndarray | None = None  # (F, N) float32 K (memory-mapped), for an exported temperature grid
+    spacing_m: float = PrimitiveParams().spacing_m  # the lattice the particles were emitted on
+    frame_dt_s: float = PrimitiveParams().frame_dt_s
 
     @classmethod
     def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
         base = growth_curves(primitive)["cloud_base_m"]
         later = base[primitive.n_frames // 2:]
         height = float(np.nanmedian(later)) if np.isfinite(later).any() else 0.0
+        spacing = float(primitive.params.get("spacing_m", PrimitiveParams().spacing_m))
         return cls(primitive.positions, primitive.counts(), np.array([0.0, 0.0, height], np.float32),
-                   primitive.cloud_water, primitive.temperature)
+                   primitive.cloud_water, primitive.temperature, spacing, float(primitive.frame_dt_s))
 
     @property
     def n_frames(self) -> int:
@@ -174,32 +179,6 @@ class Genealogy:
         return sum(a.nbytes for a in (self.level, self.parent, self.parent_particle, self.t0, self.speed,
                                       self.size, self.cell, self.max_level_reached, self.cloud_counts,
                                       self.copy_counts))
-
-
-@dataclass
-class CloudFrame:
-    """The cloud particles of one step: positions, and which copy each run of particles belongs to."""
-
-    step: int
-    positions: np.ndarray  # (n, 3) float32, metres
-    copies: np.ndarray  # (k,) int64: copy ids present, in output order
-    offsets: np.ndarray  # (k + 1,) int64: particles of copies[c] are positions[offsets[c]:offsets[c + 1]]
-    genealogy: Genealogy = field(repr=False)
-
-    @property
-    def copy_id(self) -> np.ndarray:
-        """Copy id of every particle (computed on request: the frame itself stores 12 bytes per particle)."""
-        return np.repeat(self.copies, np.diff(self.offsets)).astype(np.int32)
-
-    @property
-    def level(self) -> np.ndarray:
-        """Recursion level of every particle (computed on request)."""
-        return np.repeat(self.genealogy.level[self.copies], np.diff(self.offsets))
-
-    def count_per_level(self, levels: int) -> np.ndarray:
-        counts = np.zeros(levels, np.int64)
-        np.add.at(counts, self.genealogy.level[self.copies] - 1, np.diff(self.offsets))
-        return counts
 
 
 def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: VapourRecord,
@@ -396,9 +375,13 @@ class CloudMapper:
     def max_count(self) -> int:
         return int(self.genealogy.cloud_counts.sum(axis=1).max(initial=0))
 
-    def cloud_particles(self, t: int, out: np.ndarray | None = None) -> CloudFrame:
-        """Cloud particles at step t. ``out``: an optional float32 buffer of at least 3 x count(t) values,
-        reused across steps so evaluating a whole animation allocates nothing per particle."""
+    def buffers(self) -> StepBuffers:
+        """Reusable arrays for evaluating step after step, sized for the busiest one."""
+        return StepBuffers(self.max_count())
+
+    def step(self, t: int, buffers: StepBuffers | None = None) -> CloudStep:
+        """Cloud particles at step t (eq. 10-11), with their fields on request. ``buffers``: reused across steps,
+        so evaluating a whole animation allocates nothing per particle."""
         g = self.genealogy
         if not 0 <= t <= g.n_steps:
             raise ValueError(f"step {t} is outside the simulation's steps 0..{g.n_steps}")
@@ -409,35 +392,30 @@ class CloudMapper:
         offsets = np.zeros(copies.size + 1, np.int64)
         np.cumsum(counts, out=offsets[1:])
         total = int(offsets[-1])
-        if out is None:
+        if buffers is None:
             out = np.empty(3 * total, np.float32)
-        elif out.dtype != np.float32 or out.ndim != 1 or out.size < 3 * total:
-            raise ValueError(f"out must be a flat float32 buffer of at least {3 * total} values")
+        elif buffers.max_particles < total:
+            raise ValueError(f"step {t} has {total:,} particles, more than its buffers hold "
+                             f"({buffers.max_particles:,})")
+        else:
+            out = buffers.get("positions", 3)
         sources = source_positions(t, copies, g, self.record, self.primitive)
         _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies],
                     self.primitive.anchor, out)
-        return CloudFrame(t, out[: 3 * total].reshape(total, 3), copies, offsets, g)
+        fields = {name: self._field_source(values) for name, values in
+                  (("cloud_water", self.primitive.cloud_water), ("temperature", self.primitive.temperature))
+                  if values is not None}
+        return CloudStep(t, self.primitive.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
+                         g.level[copies], g.size[copies], g.t0[copies], self.primitive.spacing_m, fields, buffers)
 
-    def cloud_water(self, frame: CloudFrame, out: np.ndarray | None = None) -> np.ndarray:
-        """Cloud water (kg/kg) of every particle of ``frame``, interpolated in s like its position: the density a
-        renderer splats. ``out``: an optional reusable float32 buffer of at least len(frame.positions) values."""
-        return self._particle_field(frame, self.primitive.cloud_water, "cloud water", out)
-
-    def temperature(self, frame: CloudFrame, out: np.ndarray | None = None) -> np.ndarray:
-        """Temperature (K) of every particle of ``frame``, interpolated in s like its position."""
-        return self._particle_field(frame, self.primitive.temperature, "temperature", out)
-
-    def _particle_field(self, frame: CloudFrame, field_values: np.ndarray | None, what: str,
-                        out: np.ndarray | None) -> np.ndarray:
-        if field_values is None:
-            raise ValueError(f"this primitive carries no {what}")
-        g = self.genealogy
-        s = g.speed[frame.copies] * (frame.step - g.t0[frame.copies])
-        f0, f1, w = self.primitive.frame_of(s)
-        total = len(frame.positions)
-        if out is None:
-            out = np.empty(total, np.float32)
-        elif out.dtype != np.float32 or out.ndim != 1 or out.size < total:
-            raise ValueError(f"out must be a flat float32 buffer of at least {total} values")
-        _copy_field(field_values, f0, f1, w, self.primitive.counts[f0], frame.offsets, out)
-        return out[:total]
+    def _field_source(self, values: np.ndarray):
+        """A per-particle primitive field (cloud water, temperature), interpolated in s like the positions."""
+        def compute(step: CloudStep, out: np.ndarray | None) -> np.ndarray:
+            g = self.genealogy
+            s = g.speed[step.copies] * (step.step - g.t0[step.copies])
+            f0, f1, w = self.primitive.frame_of(s)
+            if out is None:
+                out = np.empty(step.n_particles, np.float32)
+            _copy_field(values, f0, f1, w, self.primitive.counts[f0], step.offsets, out)
+            return out[: step.n_particles]
+        return compute

@@ -18,28 +18,56 @@ from pathlib import Path
 from typing import Any
 
 import numba
-import numpy as np
 import psutil
 
 from cumuliform import __version__
 from cumuliform.atomic import save_json
+from cumuliform.cloudstep import FIELD_BYTES
 from cumuliform.cluster import ClusterOptions, FrameCluster
 from cumuliform.export import contact_sheet, pick_contact_frames, write_gif, write_mp4
-from cumuliform.export.particles import particle_attributes, write_usd_points
-from cumuliform.frames import FRAME_FORMAT_VERSION, VDB_GRIDS, FrameJob, frame_file
+from cumuliform.export.base import Output
+from cumuliform.export.images import PngOutput
+from cumuliform.export.registry import choose_outputs
+from cumuliform.frames import DENSITY_GRIDS, FRAME_FORMAT_VERSION, FrameJob
 from cumuliform.hybrid import HybridSimulation
 from cumuliform.noise import save_map_png
 from cumuliform.outputs import Manifest, OutputLock, sweep_temp_files
 from cumuliform.render.params import RenderParams
+from cumuliform.render.registry import RENDERERS
 from cumuliform.report import run_stats, save_counts_plot
 from cumuliform.scene import Scene
-from cumuliform.volume import SPLAT_GRID_BYTES, FrameBuffers, animation_grid, cloud_water_ceiling
+from cumuliform.volume import splat_bytes
 
-__all__ = ["EXPORTS", "USD_FILE", "VDB_GRIDS", "MemoryBudgetError", "RunOutputs", "check_exports", "memory_estimate",
-           "run_scene"]
+__all__ = ["MemoryBudgetError", "RunOptions", "RunOutputs", "memory_estimate", "run_scene"]
 
 Progress = Callable[[str, int, int], None]
 """progress(phase, done, total) for "primitive", "genealogy" and "render"."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run a scene, beyond the scene itself."""
+
+    render: RenderParams | None = None
+    """Overrides the scene's [render] table."""
+    outputs: tuple[Output, ...] = field(default_factory=lambda: tuple(choose_outputs([])))
+    """What to write per frame (``cumuliform.export.registry.choose_outputs``; the PNG picture is always among
+    them)."""
+    gif: bool = True
+    overwrite: bool = False
+    """Redo files already finished; replace a folder made by another run."""
+    threads: int | None = None
+    """Numba threads of a serial run (None: Numba's count)."""
+    max_memory: int | None = None
+    """Refuse, before any frame, a run whose ``memory_estimate`` has a process above this many bytes (also refused:
+    above this machine's available memory)."""
+    cluster: ClusterOptions | None = None
+    """Compute the frames on Dask (a script that starts local workers needs the usual
+    ``if __name__ == "__main__":`` guard: Dask spawns worker processes that import it)."""
+
+    def __post_init__(self) -> None:
+        if not any(isinstance(o, PngOutput) for o in self.outputs):
+            raise ValueError("a run always writes its PNG frames: outputs must include the png output")
 
 
 @dataclass
@@ -52,56 +80,31 @@ class RunOutputs:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
-EXPORTS = ("vdb", "ply", "npz", "usd")
-"""--export choices: OpenVDB density per frame, PLY and npz particle caches per frame, one time-sampled USD."""
-
-USD_FILE = "exports/particles.usdc"
-"""The USD export: every frame's particles as time samples of one file."""
-
-
-def check_exports(kinds: list[str]) -> list[str]:
-    unknown = [k for k in kinds if k not in EXPORTS]
-    if unknown:
-        raise ValueError(f"unknown export {unknown[0]!r}: expected a comma list of {', '.join(EXPORTS)}")
-    return list(dict.fromkeys(kinds))
-
-
 class MemoryBudgetError(ValueError):
     """A run that would not fit the memory it may use: refused before any frame is computed."""
 
 
-def memory_estimate(sim: HybridSimulation, grid, params: RenderParams, threads: int, exports: list[str],
-                    workers: int = 0) -> dict[str, Any]:
+def memory_estimate(job: FrameJob, threads: int, workers: int = 0) -> dict[str, Any]:
     """Bytes the run needs, by process and item. ``worker``: one process computing frames (``threads`` Numba
-    threads): the frame buffers (12 B positions + 4 B water per particle of the busiest step), the density grid,
-    its copy for the renderer and the splat's private grids, the renderer's scratch (136 B per pixel, measured
-    with tracemalloc: rays, linear and tone-mapped images; 12 B per voxel: optical depths towards the sun and up,
-    a reordered density), the particle attributes of ply/npz exports (21 B per particle, plus 25 B for PLY's
-    table), the OpenVDB writer's copy, and its copy of the simulation (vapour record, genealogy, the primitive's
-    frames); on a cluster also a frame's files, held twice (written, then read to send). ``driver``: the process
-    that plans the run: the simulation, the USD export's frames (kept to the end), and on a cluster the frames
-    arriving from ``workers`` workers. Serial runs (``workers=0``) compute frames in the driver.
-    """
-    particles = sim.mapper.max_count()
-    voxels = int(np.prod(grid.shape))
-    simulation = int(sim.record.nbytes + sim.genealogy.nbytes + sim.primitive.positions.nbytes
-                     + sim.primitive.cloud_water.nbytes)
+    threads): the step's positions, cloud water and weights (particles of the busiest step), the density grids and
+    the splat's private grids, the renderer's scratch, each output's own need, and its copy of the simulation;
+    on a cluster also a frame's files, held twice (written, then read to send). ``driver``: the process that plans
+    the run: the simulation, and on a cluster the frames arriving from ``workers`` workers. Serial runs
+    (``workers=0``) compute frames in the driver. Every item comes from the module that allocates it."""
+    sizes = job.sizes()
+    per_particle = sum(FIELD_BYTES[name] for name in ("positions", "cloud_water", "weights"))
     worker = {
-        "particle_buffers": 16 * particles,
-        "density_grids": SPLAT_GRID_BYTES * voxels * threads + 4 * voxels * 2,
-        "render_scratch": 136 * params.width * params.height + 12 * voxels,
-        "simulation": simulation,
+        "step_buffers": per_particle * sizes.particles,
+        "density_grids": 4 * DENSITY_GRIDS * sizes.voxels + splat_bytes(sizes.voxels, threads),
+        "render_scratch": RENDERERS[job.params.renderer].memory(sizes.pixels, sizes.voxels),
+        "simulation": job.sim.nbytes,
     }
-    if "ply" in exports or "npz" in exports:
-        worker["particle_attributes"] = (21 + (25 if "ply" in exports else 0)) * particles
-    if "vdb" in exports:
-        worker["vdb_writer"] = 8 * voxels
-    files = 3 * params.width * params.height + (4 * voxels if "vdb" in exports else 0) + 25 * particles * sum(
-        k in exports for k in ("ply", "npz"))
-    driver: dict[str, int] = {"simulation": simulation}
-    if "usd" in exports:
-        frames = len(params.steps(sim.steps, sim.record.first_condensation_step))
-        driver["usd_frames"] = 25 * int(sim.genealogy.cloud_counts.sum(axis=1).max(initial=0)) * frames
+    for output in job.outputs:
+        need = output.memory(sizes)
+        if need:
+            worker[f"{output.name}_output"] = need
+    files = sum(output.file_bytes(sizes) for output in job.outputs)
+    driver: dict[str, int] = {"simulation": job.sim.nbytes}
     if workers:
         worker["frame_files"] = 2 * files
         driver["frames_arriving"] = files * workers
@@ -115,7 +118,7 @@ def memory_estimate(sim: HybridSimulation, grid, params: RenderParams, threads: 
 
 
 def _refuse_if_too_big(estimate: dict[str, Any], max_memory: int | None, local_workers: bool,
-                       worker_limits: dict[str, int], exports: list[str]) -> None:
+                       worker_limits: dict[str, int]) -> None:
     """MemoryBudgetError, in one line, if a process would exceed ``max_memory``, a worker the smallest Dask memory
     limit, or the processes on this machine together its available memory."""
     workers, worker, driver = estimate["workers"], estimate["worker"], estimate["driver"]
@@ -134,11 +137,9 @@ def _refuse_if_too_big(estimate: dict[str, Any], max_memory: int | None, local_w
     for who, items, limit, what in checks:
         if items["total"] > limit:
             largest = max((k for k in items if k != "total"), key=items.get)
-            advice = "lower [render] max_voxels or the resolution, render fewer steps"
+            advice = "lower [render] max_voxels or the resolution, render fewer steps, write fewer exports"
             if workers:
                 advice += ", use fewer --workers" if local_workers else ", use workers with more memory"
-            if "usd" in exports:
-                advice += ", or drop the usd export"
             raise MemoryBudgetError(
                 f"{who} needs about {items['total'] / 2**20:,.0f} MiB (most for {largest}: "
                 f"{items[largest] / 2**20:,.0f} MiB), more than {what} ({limit / 2**20:,.0f} MiB); {advice}")
@@ -149,66 +150,54 @@ def _made_from(scene: Scene, params: RenderParams) -> dict[str, Any]:
     return {"scene": scene.to_dict(), "render": asdict(params), "frame_format": FRAME_FORMAT_VERSION}
 
 
-def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = None, exr: bool = False,
-              gif: bool = True, exports: tuple[str, ...] | list[str] = (), half_vdb: bool = False,
-              vdb_grids: tuple[str, ...] | list[str] = ("density",),
-              overwrite: bool = False, threads: int | None = None, progress: Progress | None = None,
-              simulation: HybridSimulation | None = None, max_memory: int | None = None,
-              cluster: ClusterOptions | None = None) -> RunOutputs:
+def run_scene(scene: Scene, out: str | Path, options: RunOptions | None = None, *,
+              progress: Progress | None = None, simulation: HybridSimulation | None = None) -> RunOutputs:
     """Simulate ``scene`` and render its animation into ``out`` (frames/, animation.mp4, animation.gif,
-    contact_sheet.png, stats.json, density_map.png, counts.png, manifest.json, and exports/ for ``exports``).
+    contact_sheet.png, stats.json, density_map.png, counts.png, manifest.json, and each output's files).
 
-    ``params`` overrides the scene's [render]. Files the manifest lists with the bytes they still have are kept
-    unless ``overwrite``, so a killed run resumes where it stopped; a folder made from another scene or other
-    settings is an ``OutputFolderError`` unless ``overwrite``. ``threads``: Numba threads of a serial run.
-    ``cluster``: compute the frames on Dask instead (a script that starts local workers needs the usual
-    ``if __name__ == "__main__":`` guard: Dask spawns worker processes that import it). ``max_memory`` (bytes):
-    refuse, before any frame, a run whose ``memory_estimate`` has a process above it (also refused: above this
-    machine's available memory).
+    Files the manifest lists with the bytes they still have are kept unless ``options.overwrite``, so a killed run
+    resumes where it stopped; a folder made from another scene or other settings is an ``OutputFolderError``
+    unless ``overwrite``. ``simulation``: one already built for ``scene``.
     """
+    options = options or RunOptions()
     out = Path(out)
-    params = params or scene.render
-    exports = check_exports(list(exports))
+    params = options.render or scene.render
     made_from = _made_from(scene, params)
     run_id = hashlib.sha256(json.dumps(made_from, sort_keys=True).encode()).hexdigest()[:16]
     out.mkdir(parents=True, exist_ok=True)
     with OutputLock(out):
         sweep_temp_files(out)
         # a folder of another run is refused before the simulation; --overwrite empties it only once the run fits
-        manifest = None if overwrite else Manifest.open(out, made_from)
+        manifest = None if options.overwrite else Manifest.open(out, made_from)
         sim = simulation or HybridSimulation.build(scene, progress=progress)
         steps = params.steps(sim.steps, sim.record.first_condensation_step)
         started = time.perf_counter()
-        grid = animation_grid(sim, steps, max_voxels=params.max_voxels)
+        job = FrameJob.for_steps(sim, steps, params, options.outputs, run_id)
+        grid = job.grid
         sim.timings_s["grid"] = time.perf_counter() - started
-        job = FrameJob(sim, grid, params, cloud_water_ceiling(sim), run_id, half_vdb, tuple(vdb_grids))
+        cluster = options.cluster
         local = cluster is not None and cluster.workers is not None
-        frame_threads = (cluster.numba_threads() if cluster else threads) or numba.get_num_threads()
-
-        def estimate_for(workers: int) -> dict[str, Any]:
-            return memory_estimate(sim, grid, params, frame_threads, exports, workers=workers)
-
-        estimate = estimate_for(cluster.workers if local else 0)  # an existing cluster's workers are counted later
+        frame_threads = (cluster.numba_threads() if cluster else options.threads) or numba.get_num_threads()
+        estimate = memory_estimate(job, frame_threads, cluster.workers if local else 0)
         if cluster is None or local:  # refused before a cluster starts; an existing one is asked for its limits
-            _refuse_if_too_big(estimate, max_memory, local, {}, exports)
+            _refuse_if_too_big(estimate, options.max_memory, local, {})
         if manifest is None:
             manifest = Manifest.open(out, made_from, overwrite=True)
-        kinds = ["png", *(["exr"] if exr else []), *(k for k in exports if k != "usd")]
-        todo_of = {step: [k for k in kinds if overwrite or not manifest.finished(frame_file(k, step), job.options(k))]
-                   for step in steps}
-        tasks = [(step, todo) for step, todo in todo_of.items() if todo]
-        rendered = sum("png" in todo for _, todo in tasks)
+        tasks = _unfinished(job, steps, manifest, options.overwrite)
+        todo_of = dict(tasks)
+        rendered = sum("png" in names for _, names in tasks)
         timings = {"splat": 0.0, "render": 0.0, "exports": 0.0}
         done = len(steps) - len(tasks)
 
         def frame_done(step: int, files: dict[str, bytes] | None, spent: dict[str, float]) -> None:
             nonlocal done
-            for kind in todo_of[step]:
-                name = frame_file(kind, step)
-                if files is None:
-                    manifest.record_file(name, job.options(kind))
-                else:
-                    manifest.write_file(name, files[name], job.options(kind))
+            for name in todo_of[step]:
+                output = job.output(name)
+                for file in output.files(step):
+                    if files is None:
+                        manifest.record_file(file, output.manifest_options())
+                    else:
+                        manifest.write_file(file, files[file], output.manifest_options())
             manifest.save()
             for part, seconds in spent.items():
                 timings[part] += seconds
@@ -221,27 +210,25 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
         started = time.perf_counter()
         fixed_costs = {"cluster_start_s": 0.0, "ship_job_s": 0.0}
         if cluster is None or not tasks:  # no cluster is started for a run that has nothing left to compute
-            _run_serially(job, tasks, out, threads, frame_done)
+            _run_serially(job, tasks, out, options.threads, frame_done)
         else:
             with FrameCluster(cluster) as frames_cluster:
                 if not local:
                     limits = frames_cluster.memory_limits()
-                    estimate = estimate_for(len(limits))
-                    _refuse_if_too_big(estimate, max_memory, False, limits, exports)
+                    estimate = memory_estimate(job, frame_threads, len(limits))
+                    _refuse_if_too_big(estimate, options.max_memory, False, limits)
                 frames_cluster.run(job, tasks, frame_done)
             fixed_costs = {"cluster_start_s": frames_cluster.start_s, "ship_job_s": frames_cluster.ship_s}
         frames_wall_s = time.perf_counter() - started
-        if "usd" in exports and (overwrite or not manifest.finished(USD_FILE)):
-            _write_usd(sim, steps, out / USD_FILE, params.fps)
-            manifest.record_file(USD_FILE)
-            manifest.save()
-        paths = [out / frame_file("png", step) for step in steps]
+        for output in job.outputs:
+            _finish(output, steps, out, params.fps, manifest, options.overwrite)
+        paths = [out / PngOutput.path(step) for step in steps]
 
         started = time.perf_counter()
         video = write_mp4(paths, out / "animation.mp4", fps=params.fps)
-        animated = write_gif(paths, out / "animation.gif", fps=min(params.fps, 12)) if gif else None
+        animated = write_gif(paths, out / "animation.gif", fps=min(params.fps, 12)) if options.gif else None
         shown = pick_contact_frames(steps, 6, scene.paper.frames_shown)
-        sheet = contact_sheet([out / frame_file("png", s) for s in shown], shown, out / "contact_sheet.png",
+        sheet = contact_sheet([out / PngOutput.path(s) for s in shown], shown, out / "contact_sheet.png",
                               columns=6 if len(shown) > 4 else len(shown))
         save_map_png(sim.density, out / "density_map.png", title=f"{scene.name}: density map")
         save_counts_plot(sim, out / "counts.png")
@@ -267,9 +254,32 @@ def run_scene(scene: Scene, out: str | Path, *, params: RenderParams | None = No
         }
         stats["timings_s"].update(timings)
         stats["memory_estimate_bytes"] = estimate
-        stats["exports"] = {kind: _export_bytes(out, kind) for kind in exports}
+        stats["exports"] = {o.name: _export_bytes(out, o, steps) for o in job.outputs if not isinstance(o, PngOutput)}
         save_json(stats, out / "stats.json")
     return RunOutputs(paths, steps, video, animated, sheet, stats)
+
+
+def _unfinished(job: FrameJob, steps: list[int], manifest: Manifest, overwrite: bool) -> list[tuple[int, list[str]]]:
+    """(step, names of the outputs with a file to write) for every step that has one."""
+    tasks = []
+    for step in steps:
+        names = [o.name for o in job.outputs
+                 if overwrite or not all(manifest.finished(f, o.manifest_options()) for f in o.files(step))]
+        if names:
+            tasks.append((step, names))
+    return tasks
+
+
+def _finish(output: Output, steps: list[int], out: Path, fps: int, manifest: Manifest, overwrite: bool) -> None:
+    """The output's files for the whole run, unless the manifest has them as they are."""
+    files = output.run_files()
+    options = output.manifest_options()
+    if not files or (not overwrite and all(manifest.finished(f, options) for f in files)):
+        return
+    output.finish(steps, out, fps)
+    for file in files:
+        manifest.record_file(file, options)
+    manifest.save()
 
 
 def _run_serially(job: FrameJob, tasks: list[tuple[int, list[str]]], out: Path, threads: int | None,
@@ -279,24 +289,13 @@ def _run_serially(job: FrameJob, tasks: list[tuple[int, list[str]]], out: Path, 
     if threads is not None:
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
     try:
-        for step, kinds in tasks:
-            frame_done(step, None, job.write(step, kinds, out))
+        for step, names in tasks:
+            frame_done(step, None, job.write(step, names, out))
     finally:
         numba.set_num_threads(before)
 
 
-def _write_usd(sim: HybridSimulation, steps: list[int], path: Path, fps: int) -> None:
-    """Every frame's particles as time samples of one USD file (gathered here: the steps are cheap to evaluate)."""
-    buffers = FrameBuffers.for_simulation(sim)
-    frames = []
-    for step in steps:
-        frame = sim.cloud_particles(step, out=buffers.positions)
-        attributes = particle_attributes(sim, frame, sim.mapper.cloud_water(frame, out=buffers.water))
-        frames.append((float(step), {k: np.array(v) for k, v in attributes.items()}))
-    write_usd_points(path, frames, fps=fps)
-
-
-def _export_bytes(out: Path, kind: str) -> dict[str, Any]:
-    files = [out / USD_FILE] if kind == "usd" else sorted((out / "exports").glob(f"*.{kind}"))
+def _export_bytes(out: Path, output: Output, steps: list[int]) -> dict[str, Any]:
+    files = [out / f for step in steps for f in output.files(step)]
     sizes = [f.stat().st_size for f in files if f.exists()]
     return {"files": len(sizes), "bytes": int(sum(sizes)), "bytes_per_file": int(sum(sizes) / max(len(sizes), 1))}

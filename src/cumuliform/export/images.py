@@ -27,6 +27,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from cumuliform.atomic import atomic_output, atomic_path
+from cumuliform.export.base import Frame, Output
 from cumuliform.validation import as_int
 
 __all__ = [
@@ -41,6 +42,8 @@ __all__ = [
     "read_exr",
     "pick_contact_frames",
     "contact_sheet",
+    "ExrOutput",
+    "PngOutput",
 ]
 
 #: An 8-bit frame: a ``(h, w, 3)`` uint8 array, or the path of an image file (PNG) holding one.
@@ -301,3 +304,39 @@ def contact_sheet(
     with atomic_output(path) as f:
         sheet.save(f, format="PNG", compress_level=6)
     return Path(path)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# as outputs of a run
+
+
+class PngOutput(Output):
+    """The frame's picture, tone-mapped: what the video, the GIF and the contact sheet are made of."""
+
+    name = "png"
+    help = "8-bit sRGB frames, frames/frame_NNNNN.png (always written)"
+    file_bytes_per_pixel = 3
+
+    @staticmethod
+    def path(step: int) -> str:
+        return f"frames/frame_{step:05d}.png"
+
+    def files(self, step: int) -> list[str]:
+        return [self.path(step)]
+
+    def write(self, frame: Frame, folder: Path) -> None:
+        write_png(folder / self.path(frame.cloud.step), frame.rgb8())
+
+
+class ExrOutput(Output):
+    """The frame's linear radiance, for grading and compositing."""
+
+    name = "exr"
+    help = "float OpenEXR frames of linear radiance, frames/frame_NNNNN.exr"
+    file_bytes_per_pixel = 12
+
+    def files(self, step: int) -> list[str]:
+        return [f"frames/frame_{step:05d}.exr"]
+
+    def write(self, frame: Frame, folder: Path) -> None:
+        write_exr(folder / self.files(frame.cloud.step)[0], frame.hdr())

@@ -12,7 +12,7 @@ A frame's particles travel as an *attribute dict*, name -> NumPy array, one entr
 clock (t the frame's step, t0 the step the copy was selected, dt the atmosphere's step ``dt_s``). It is not the
 primitive's own clock s = A (t - t0), which runs A times faster, nor the birth time of the single particle.
 
-``particle_attributes`` assembles the dict from a ``CloudFrame``; ``write_ply`` / ``write_npz`` store one frame
+``step_attributes`` assembles the dict from a ``CloudStep``; ``write_ply`` / ``write_npz`` store one frame
 per file, ``write_usd_points`` a whole animation in one file. Every writer is atomic: it writes a hidden temp
 file beside the target and renames it over the target only once complete, so a crash or error leaves the earlier
 file (or none) and no temp. Every writer and reader checks the dict (``check_attributes``) and raises a
@@ -31,12 +31,14 @@ from typing import Any
 import numpy as np
 import plyfile
 
-from cumuliform.atomic import atomic_output
-from cumuliform.atomic import atomic_path
+from cumuliform.atomic import atomic_output, atomic_path
+from cumuliform.cloudstep import CloudStep
+from cumuliform.export.base import Frame, Output
 from cumuliform.validation import as_real, is_finite_real
 
-__all__ = ["ATTRIBUTES", "REQUIRED_ATTRIBUTES", "check_attributes", "particle_attributes", "write_ply",
-           "read_ply", "write_npz", "read_npz", "write_usd_points", "read_usd_points"]
+__all__ = ["ATTRIBUTES", "REQUIRED_ATTRIBUTES", "NpzOutput", "PlyOutput", "UsdOutput", "check_attributes",
+           "read_npz", "read_ply", "read_usd_points", "step_attributes", "stitch_usd_frames", "write_npz", "write_ply",
+           "write_usd_points"]
 
 ATTRIBUTES: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "position": (np.dtype(np.float32), (3,)),
@@ -96,38 +98,13 @@ def check_attributes(attributes: Mapping[str, Any]) -> int:
     return int(n)
 
 
-def particle_attributes(sim: Any, frame: Any, water: np.ndarray | bool | None = None) -> dict[str, np.ndarray]:
-    """The attribute dict of one ``CloudFrame`` of ``sim`` (a ``HybridSimulation``).
-
-    ``water``: None (default) includes ``cloud_water`` when the primitive carries it and leaves it out otherwise;
-    True requires it (ValueError if the primitive has none); False leaves it out; an array is used as the frame's
-    cloud water (float32, one per particle), e.g. one already computed with ``sim.mapper.cloud_water(frame)``.
-
-    ``position`` is ``frame.positions`` itself, not a copy: with a reused ``out`` buffer it changes with the next
-    frame, so write it before evaluating the next step. The other arrays are new.
-    """
-    genealogy = frame.genealogy
-    if genealogy is not sim.genealogy:
-        raise ValueError("frame does not belong to this simulation (its genealogy is another one)")
-    dt = as_real("atmosphere dt_s", sim.scene.atmosphere.dt_s, 0.0, math.inf)
-    counts = np.diff(frame.offsets)
-    copies = frame.copies
-    age = ((frame.step - genealogy.t0[copies].astype(np.float64)) * dt).astype(np.float32)
-    attributes = {
-        "position": frame.positions,
-        "level": np.repeat(genealogy.level[copies].astype(np.uint8), counts),
-        "copy_id": frame.copy_id,
-        "age": np.repeat(age, counts),
-    }
-    if isinstance(water, np.ndarray):
-        attributes["cloud_water"] = water
-    elif water is None or water is True:
-        if sim.mapper.primitive.cloud_water is not None:
-            attributes["cloud_water"] = sim.mapper.cloud_water(frame)
-        elif water is True:
-            raise ValueError("cloud_water was requested, but this simulation's primitive carries no cloud water")
-    elif water is not False:
-        raise ValueError(f"water must be None, True, False or a float32 array, got {type(water).__name__}")
+def step_attributes(cloud: CloudStep) -> dict[str, np.ndarray]:
+    """The attribute dict of one ``CloudStep``: position, level, copy id, age, and cloud water when the primitive
+    carries it. The arrays are the step's own (``position`` may live in reused buffers): write them before the next
+    step is evaluated."""
+    attributes = {"position": cloud.positions, "level": cloud.level, "copy_id": cloud.copy_id, "age": cloud.age}
+    if cloud.has("cloud_water"):
+        attributes["cloud_water"] = cloud.cloud_water
     check_attributes(attributes)
     return attributes
 
@@ -363,3 +340,107 @@ def read_usd_points(path: str | os.PathLike[str],
         check_attributes(attributes)
         frames.append((float(time), attributes))
     return frames
+
+
+def stitch_usd_frames(path: str | os.PathLike[str], frame_files: Iterable[str | os.PathLike[str]],
+                      fps: float = 24.0, prim_path: str = "/Cloud") -> Path:
+    """One USD stage at ``path`` (``.usda``) that plays the one-frame USD files ``frame_files`` (written by
+    ``write_usd_points``, ascending time codes) as value clips (``UsdUtils.StitchClips``): readers see one
+    time-sampled ``Points`` prim, and only the frame being read is loaded. Beside it: ``NAME.topology.usda`` (the
+    prims) and ``NAME.manifest.usda`` (which attributes are animated). Up axis Z, metres,
+    timeCodesPerSecond = framesPerSecond = ``fps``. The three files are written under a temp folder and moved
+    into place, the stage last, so a killed run never leaves a stage pointing at missing layers."""
+    import shutil
+    import tempfile
+
+    from pxr import Sdf, Usd, UsdGeom, UsdUtils
+
+    target = Path(path)
+    if target.suffix != ".usda":
+        raise ValueError(f"USD stage {target} must end in .usda")
+    files = [Path(f) for f in frame_files]
+    if not files:
+        raise ValueError("stitch_usd_frames needs at least one frame file")
+    with tempfile.TemporaryDirectory(prefix=".usd-stitch-", dir=target.parent) as temp:
+        staged = Path(temp) / target.name
+        layer = Sdf.Layer.CreateNew(str(staged))
+        relative = [os.path.relpath(f, target.parent) for f in files]
+        cwd = os.getcwd()
+        os.chdir(target.parent)  # StitchClips records the clip paths relative to the stage as given
+        try:
+            ok = UsdUtils.StitchClips(layer, relative, Sdf.Path(prim_path))
+        finally:
+            os.chdir(cwd)
+        if not ok:
+            raise OSError(f"USD could not stitch {len(files)} frame files into {target}")
+        stage = Usd.Stage.Open(layer)
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetFramesPerSecond(fps)
+        layer.Save()
+        produced = sorted(Path(temp).iterdir(), key=lambda f: f.name == target.name)  # the stage last
+        for file in produced:
+            shutil.move(str(file), target.parent / file.name)
+    return target
+
+
+# ---------------------------------------------------------------------------------------------------- as outputs
+
+
+class PlyOutput(Output):
+    """A frame's particles for point renderers and simulators (Houdini, Blender's point clouds, Meshlab)."""
+
+    name = "ply"
+    help = "binary PLY particle cache per frame, exports/particles_NNNNN.ply"
+    bytes_per_particle = 46  # the attribute arrays (21 B) and PLY's structured table (25 B)
+    file_bytes_per_particle = 25
+
+    def files(self, step: int) -> list[str]:
+        return [f"exports/particles_{step:05d}.ply"]
+
+    def write(self, frame: Frame, folder: Path) -> None:
+        step = frame.cloud.step
+        write_ply(folder / self.files(step)[0], step_attributes(frame.cloud),
+                  comments=(f"cumuliform scene {frame.scene_name}, step {step}",))
+
+
+class NpzOutput(Output):
+    """A frame's particles as NumPy arrays, for scripts."""
+
+    name = "npz"
+    help = "NumPy particle cache per frame, exports/particles_NNNNN.npz"
+    bytes_per_particle = 21
+    file_bytes_per_particle = 25
+
+    def files(self, step: int) -> list[str]:
+        return [f"exports/particles_{step:05d}.npz"]
+
+    def write(self, frame: Frame, folder: Path) -> None:
+        write_npz(folder / self.files(frame.cloud.step)[0], step_attributes(frame.cloud))
+
+
+class UsdOutput(Output):
+    """The animation's particles as one USD stage (Houdini Solaris, Omniverse, Blender): a one-frame USD file per
+    frame, written with the frame, and at the end a small stage that plays them as value clips."""
+
+    name = "usd"
+    help = ("USD points per frame (exports/usd/particles_NNNNN.usdc) and one time-sampled stage playing them, "
+            "exports/particles.usda")
+    bytes_per_particle = 37  # the attribute arrays and USD's own copy of them
+    file_bytes_per_particle = 16
+    STAGE = "exports/particles.usda"
+
+    def files(self, step: int) -> list[str]:
+        return [f"exports/usd/particles_{step:05d}.usdc"]
+
+    def write(self, frame: Frame, folder: Path) -> None:
+        cloud = frame.cloud
+        write_usd_points(folder / self.files(cloud.step)[0], [(float(cloud.step), step_attributes(cloud))],
+                         width_m=cloud.spacing_m)
+
+    def run_files(self) -> list[str]:
+        return [self.STAGE, self.STAGE.replace(".usda", ".topology.usda"), self.STAGE.replace(".usda", ".manifest.usda")]
+
+    def finish(self, steps: Iterable[int], folder: Path, fps: int) -> None:
+        stitch_usd_frames(folder / self.STAGE, [folder / self.files(step)[0] for step in steps], fps=fps)

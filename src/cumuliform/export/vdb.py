@@ -9,15 +9,13 @@ What is written
 * One file holds one or more **float grids** (``{"density": array, "temperature": array, ...}``), each a
   3-D array indexed ``[z, y, x]`` like every cumuliform volume (``GridSpec.shape`` is ``(nz, ny, nx)``),
   stored as float32 (or float16 with ``half=True``).
-* **Placement**: all grids of a file share one ``transform``: a ``VolumeTransform(origin, voxel_size)`` or any
-  object with those attributes (a ``cumuliform.volume.GridSpec`` works as is). ``origin`` is the world
-  ``(x, y, z)`` of the **min corner** of voxel ``[0, 0, 0]``, metres; ``voxel_size`` an edge in metres (or
-  ``(dx, dy, dz)``). Array element ``[k, j, i]`` becomes the VDB voxel at index coordinate ``(i, j, k)``
-  (OpenVDB's ijk are x, y, z), and the VDB index-to-world map is ``world = ijk * voxel_size + origin +
-  voxel_size / 2``: OpenVDB puts voxel *centres* at integer ijk, so voxel ``(i, j, k)``'s centre is at
-  ``origin + ((i, j, k) + 0.5) * voxel_size``, exactly what ``GridSpec.voxel_centres`` says (a
-  ``UniformScaleTranslateMap``, or ``ScaleTranslateMap`` for unequal edges). Axes are cumuliform's world axes,
-  z up.
+* **Placement**: all grids of a file share one ``cumuliform.grid.GridSpec``. ``origin`` is the world
+  ``(x, y, z)`` of the **min corner** of voxel ``[0, 0, 0]``, metres; ``voxel_size`` an edge in metres. Array
+  element ``[k, j, i]`` becomes the VDB voxel at index coordinate ``(i, j, k)`` (OpenVDB's ijk are x, y, z), and
+  the VDB index-to-world map is ``world = ijk * voxel_size + origin + voxel_size / 2``: OpenVDB puts voxel
+  *centres* at integer ijk, so voxel ``(i, j, k)``'s centre is at ``origin + ((i, j, k) + 0.5) * voxel_size``,
+  exactly what ``GridSpec.voxel_centres`` says (a ``UniformScaleTranslateMap``). Axes are cumuliform's world
+  axes, z up.
 * **Sparse**: the standard OpenVDB tree (``Tree_float_5_4_3``: root -> 32^3 internal -> 16^3 internal -> 8^3
   leaves). Background value 0. A voxel is **active** when its stored value is not 0 and ``|value| >
   threshold`` (default ``threshold=0``: every non-zero voxel); voxels at or under the threshold are written as
@@ -28,7 +26,7 @@ What is written
   OpenVDB's own writer adds (``name``, ``file_bbox_min``/``file_bbox_max``, ``file_voxel_count``,
   ``file_mem_bytes`` (an estimate of OpenVDB's in-memory size), ``file_compression``,
   ``is_saved_as_half_float``), plus ``creator`` and ``cumuliform_shape`` (the array's ``(nx, ny, nz)``, for
-  ``read_vdb``). File metadata: ``creator: cumuliform``. The file's UUID is random unless ``file_uuid`` is given
+  readers that want the dense array back). File metadata: ``creator: cumuliform``. The file's UUID is random unless ``file_uuid`` is given
   (cumuliform's runs derive it from the scene and step, so a frame always has the same bytes); grid offsets
   are written, so readers can seek to one grid.
 * **Compression**: ``"none"`` (default; what OpenVDB itself writes for fog volumes: it drops zip for them) or
@@ -45,33 +43,32 @@ field 10.0. Little-endian, as OpenVDB writes on every platform it supports.
 The file is written atomically (``cumuliform.atomic.atomic_output``): a failure leaves the old file or none,
 never a torn one, and no temp file.
 
-``read_vdb`` reads what ``write_vdb`` writes (and other uncompressed or zip-compressed float 5-4-3 grids,
-tiles included; not Blosc): for round-trip tests and quick looks. The reference reader is OpenVDB itself.
+The tests read the files back with their own small reader and with OpenVDB itself.
 """
 
 from __future__ import annotations
 
-import io
 import math
 import os
 import struct
 import uuid
 import zlib
 from collections.abc import Collection, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
 import numpy as np
 
 from cumuliform.atomic import atomic_output
+from cumuliform.export.base import Frame, Output, OutputError, OutputOption
+from cumuliform.grid import GridSpec
 
 __all__ = [
     "GRID_TYPE",
-    "VdbGrid",
+    "VDB_GRIDS",
+    "VdbOutput",
     "VdbGridInfo",
-    "VolumeTransform",
-    "read_vdb",
     "write_vdb",
 ]
 
@@ -100,18 +97,6 @@ Compression = Literal["none", "zip"]
 
 
 @dataclass(frozen=True)
-class VolumeTransform:
-    """Where a grid sits in the world.
-
-    origin:     world (x, y, z) of the min corner of voxel [0, 0, 0], metres.
-    voxel_size: voxel edge, metres: one number, or (dx, dy, dz).
-    """
-
-    origin: tuple[float, float, float]
-    voxel_size: float | tuple[float, float, float]
-
-
-@dataclass(frozen=True)
 class VdbGridInfo:
     """What ``write_vdb`` wrote for one grid."""
 
@@ -123,76 +108,17 @@ class VdbGridInfo:
     half: bool
 
 
-@dataclass
-class VdbGrid:
-    """One grid as ``read_vdb`` found it."""
-
-    name: str
-    grid_type: str
-    half: bool
-    background: float
-    metadata: dict[str, Any]
-    scale: tuple[float, float, float]        # index -> world: world = ijk * scale + translation
-    translation: tuple[float, float, float]
-    map_type: str
-    leaves: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = field(repr=False)
-    """leaf origin (x, y, z) -> (values (8, 8, 8) float32 [x, y, z], active (8, 8, 8) bool)"""
-    tiles: list[tuple[tuple[int, int, int], int, float, bool]] = field(repr=False)
-    """(origin (x, y, z), width in voxels, value, active) of every tile"""
-
-    @property
-    def active_voxels(self) -> int:
-        return (sum(int(a.sum()) for _, a in self.leaves.values())
-                + sum(w ** 3 for _, w, _, on in self.tiles if on))
-
-    def dense(self, shape: tuple[int, int, int] | None = None) -> np.ndarray:
-        """The values over index [0, shape) as a float32 ``[z, y, x]`` array; ``shape`` (nz, ny, nx) defaults to
-        the ``cumuliform_shape`` metadata, else to just past the highest leaf."""
-        if shape is None:
-            if "cumuliform_shape" in self.metadata:
-                nx, ny, nz = self.metadata["cumuliform_shape"]
-                shape = (nz, ny, nx)
-            else:
-                hi = np.zeros(3, np.int64)
-                for o in self.leaves:
-                    hi = np.maximum(hi, np.array(o) + 8)
-                shape = (int(hi[2]), int(hi[1]), int(hi[0]))
-        nz, ny, nx = (int(n) for n in shape)
-        out = np.full((nx, ny, nz), self.background, np.float32)
-        for (x0, y0, z0), w, value, _ in self.tiles:
-            out[max(x0, 0):max(x0 + w, 0), max(y0, 0):max(y0 + w, 0), max(z0, 0):max(z0 + w, 0)] = value
-        for (x0, y0, z0), (values, _) in self.leaves.items():
-            if x0 >= nx or y0 >= ny or z0 >= nz or x0 + 8 <= 0 or y0 + 8 <= 0 or z0 + 8 <= 0:
-                continue
-            sx, sy, sz = max(-x0, 0), max(-y0, 0), max(-z0, 0)
-            ex, ey, ez = min(8, nx - x0), min(8, ny - y0), min(8, nz - z0)
-            out[x0 + sx:x0 + ex, y0 + sy:y0 + ey, z0 + sz:z0 + ez] = values[sx:ex, sy:ey, sz:ez]
-        return np.ascontiguousarray(out.transpose(2, 1, 0))
-
-    def index_to_world(self, ijk: Any) -> np.ndarray:
-        """World (x, y, z) of index coordinates (x, y, z): voxel centres at integers."""
-        return np.asarray(ijk, np.float64) * np.array(self.scale) + np.array(self.translation)
-
-
 # --- checking the arguments ---------------------------------------------------------------------------------
 
 
-def _transform_parts(transform: Any) -> tuple[np.ndarray, np.ndarray]:
-    try:
-        origin, size = transform.origin, transform.voxel_size
-    except AttributeError:
-        raise ValueError(f"transform {transform!r} is invalid: expected a VolumeTransform(origin, voxel_size) or "
-                         "an object with origin and voxel_size attributes") from None
-    o = np.array(origin, dtype=np.float64).reshape(-1)
-    if o.shape != (3,) or not np.isfinite(o).all():
-        raise ValueError(f"transform origin {origin!r} is invalid: expected three finite numbers (x, y, z), metres")
-    s = np.array(size, dtype=np.float64).reshape(-1)
-    if s.shape == (1,):
-        s = np.repeat(s, 3)
-    if s.shape != (3,) or not (np.isfinite(s).all() and (s > 0).all()):
-        raise ValueError(f"transform voxel_size {size!r} is invalid: expected a finite number > 0 metres "
-                         "(or three, dx, dy, dz)")
-    return o, s
+def _grid_parts(grid: GridSpec, arrays: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(grid, GridSpec):
+        raise ValueError(f"grid {grid!r} is invalid: expected a cumuliform.grid.GridSpec")
+    for name, array in arrays.items():
+        if any(n > m for n, m in zip(array.shape, grid.shape)):
+            raise ValueError(f"grid {name!r} has shape {array.shape}, larger than the GridSpec's {grid.shape} "
+                             "(nz, ny, nx)")
+    return grid.origin.copy(), np.full(3, grid.voxel_size)
 
 
 def _per_grid(value: Any, names: Collection[str], what: str, default: Any) -> dict[str, Any]:
@@ -256,11 +182,9 @@ def _metamap(items: Mapping[str, Any]) -> bytes:
 
 def _transform_bytes(origin: np.ndarray, size: np.ndarray) -> bytes:
     translation = origin + 0.5 * size  # voxel (0, 0, 0)'s centre
-    uniform = size[0] == size[1] == size[2]
     inverse = 1.0 / size
     parts = [translation, size, np.abs(size), inverse, inverse * inverse, inverse / 2]
-    map_type = "UniformScaleTranslateMap" if uniform else "ScaleTranslateMap"
-    return _string(map_type) + np.concatenate(parts).astype("<f8").tobytes()
+    return _string("UniformScaleTranslateMap") + np.concatenate(parts).astype("<f8").tobytes()
 
 
 def _chunk(data: bytes, zipped: bool) -> bytes:
@@ -384,7 +308,7 @@ def write_vdb(
     path: str | os.PathLike[str],
     grids: Mapping[str, np.ndarray],
     *,
-    transform: Any,
+    grid: GridSpec,
     half: bool | Collection[str] = False,
     threshold: float | Mapping[str, float] = 0.0,
     compression: Compression = "none",
@@ -395,8 +319,8 @@ def write_vdb(
 ) -> list[VdbGridInfo]:
     """Write ``grids`` (name -> float array [z, y, x]) into one OpenVDB file at ``path``, atomically.
 
-    transform:     ``VolumeTransform(origin, voxel_size)`` or any object with those attributes (a ``GridSpec``):
-                   world (x, y, z) of voxel [0, 0, 0]'s min corner and the voxel edge, metres.
+    grid:          where the voxels are (``cumuliform.grid.GridSpec``): world (x, y, z) of voxel [0, 0, 0]'s min
+                   corner and the voxel edge, metres; every array starts at its voxel [0, 0, 0] and fits inside it.
     half:          store values as float16: True for every grid, or a collection of grid names.
     threshold:     a voxel is active (stored) when ``|value| > threshold`` (and the stored value is not 0);
                    the rest is background 0. One number, or per grid name (missing names: 0).
@@ -412,7 +336,7 @@ def write_vdb(
         raise ValueError("grids is invalid: expected a non-empty mapping of name -> 3-D array")
     arrays = {name: _check_grid(name, a) for name, a in grids.items()}
     names = list(arrays)
-    origin, size = _transform_parts(transform)
+    origin, size = _grid_parts(grid, arrays)
     if compression not in ("none", "zip"):
         raise ValueError(f"compression = {compression!r} is invalid: expected 'none' or 'zip'")
     if isinstance(half, (bool, np.bool_)):
@@ -504,192 +428,50 @@ def _write_grid(f: BinaryIO, name: str, array: np.ndarray, half: bool, threshold
                        tree.bbox[1] if tree.bbox else None, half)
 
 
-# --- reading ------------------------------------------------------------------------------------------------
+# --- as an output of a run ----------------------------------------------------------------------------------
+
+VDB_GRIDS = ("density", "level", "temperature")
+"""Grids a run's OpenVDB files may hold: cloud water (kg/kg), and the cloud-water-weighted mean recursion level and
+temperature (K) of each voxel."""
 
 
-class _Reader:
-    def __init__(self, data: bytes):
-        self.buf = io.BytesIO(data)
-
-    def take(self, n: int) -> bytes:
-        b = self.buf.read(n)
-        if len(b) != n:
-            raise ValueError("VDB file is truncated")
-        return b
-
-    def unpack(self, fmt: str) -> tuple:
-        return struct.unpack("<" + fmt, self.take(struct.calcsize("<" + fmt)))
-
-    def string(self) -> str:
-        (n,) = self.unpack("I")
-        return self.take(n).decode("utf-8", errors="replace")
-
-    def metamap(self) -> dict[str, Any]:
-        (count,) = self.unpack("I")
-        out: dict[str, Any] = {}
-        for _ in range(count):
-            name, type_name = self.string(), self.string()
-            (size,) = self.unpack("I")
-            raw = self.take(size)
-            out[name] = _meta_value(type_name, raw)
-        return out
-
-    def values(self, count: int, half: bool, zipped: bool) -> np.ndarray:
-        dtype = np.dtype("<f2" if half else "<f4")
-        if count == 0 and half:
-            return np.zeros(0, np.float32)
-        nbytes = count * dtype.itemsize
-        if zipped:
-            (stored,) = self.unpack("q")
-            if stored <= 0:
-                if -stored != nbytes:
-                    raise ValueError(f"VDB zip chunk holds {-stored} bytes, expected {nbytes}")
-                raw = self.take(nbytes)
-            else:
-                raw = zlib.decompress(self.take(stored))
-                if len(raw) != nbytes:
-                    raise ValueError(f"VDB zip chunk unpacks to {len(raw)} bytes, expected {nbytes}")
-        else:
-            raw = self.take(nbytes)
-        return np.frombuffer(raw, dtype).astype(np.float32)
-
-    def node_values(self, size: int, value_mask: np.ndarray, flags: int, half: bool, background: float) -> np.ndarray:
-        """io::readCompressedValues: all ``size`` values of a node, inactive ones reconstructed."""
-        (meta,) = self.unpack("b")
-        inactive0 = background if meta == NO_MASK_OR_INACTIVE_VALS else -background
-        inactive1 = background
-        if meta in (NO_MASK_AND_ONE_INACTIVE_VAL, MASK_AND_ONE_INACTIVE_VAL, MASK_AND_TWO_INACTIVE_VALS):
-            (inactive0,) = self.unpack("f")
-            if meta == MASK_AND_TWO_INACTIVE_VALS:
-                (inactive1,) = self.unpack("f")
-        selection = None
-        if meta in (MASK_AND_NO_INACTIVE_VALS, MASK_AND_ONE_INACTIVE_VAL, MASK_AND_TWO_INACTIVE_VALS):
-            selection = _unpack_mask(self.take(size // 8), size)
-        zipped = bool(flags & COMPRESS_ZIP)
-        if flags & COMPRESS_BLOSC:
-            raise ValueError("this VDB file is Blosc-compressed: read_vdb reads uncompressed or zip files only")
-        if flags & COMPRESS_ACTIVE_MASK and meta != NO_MASK_AND_ALL_VALS:
-            out = np.where(selection, np.float32(inactive1), np.float32(inactive0)) if selection is not None \
-                else np.full(size, inactive0, np.float32)
-            out[value_mask] = self.values(int(value_mask.sum()), half, zipped)
-            return out
-        return self.values(size, half, zipped)
+def _grid_list(text: str) -> tuple[str, ...]:
+    names = [g.strip() for g in text.split(",") if g.strip()]
+    unknown = [g for g in names if g not in VDB_GRIDS]
+    if unknown:
+        raise OutputError(f"--vdb-grids {text!r}: expected a comma list of {', '.join(VDB_GRIDS)}")
+    return tuple(dict.fromkeys(["density", *names]))
 
 
-def _meta_value(type_name: str, raw: bytes) -> Any:
-    simple = {"bool": "?", "int32": "i", "int64": "q", "float": "f", "double": "d",
-              "vec3i": "3i", "vec3s": "3f", "vec3d": "3d"}
-    if type_name == "string":
-        return raw.decode("utf-8", errors="replace")
-    if type_name in simple and len(raw) == struct.calcsize("<" + simple[type_name]):
-        v = struct.unpack("<" + simple[type_name], raw)
-        return v[0] if len(v) == 1 else tuple(v)
-    return raw  # unknown type: the raw bytes
+class VdbOutput(Output):
+    """One OpenVDB file per frame, the density grid (and extra grids), for Blender, Houdini and game engines."""
 
+    name = "vdb"
+    help = "OpenVDB fog volume per frame, exports/density_NNNNN.vdb (cloud water, kg/kg; metres, z up)"
+    options = (
+        OutputOption("grids", "--vdb-grids", "extra OpenVDB grids beside density: level (mean recursion level), "
+                     "temperature (K)", ("density",), _grid_list),
+        OutputOption("half", "--half", "store OpenVDB grids as half floats", False),
+    )
+    bytes_per_voxel = 8  # the writer's copy of a grid, and its sparse tree
+    file_bytes_per_voxel = 4
 
-def _unpack_mask(b: bytes, size: int) -> np.ndarray:
-    return np.unpackbits(np.frombuffer(b, np.uint8), bitorder="little")[:size].astype(bool)
+    def check(self) -> None:
+        grids = tuple(self.values["grids"])
+        if "density" not in grids or any(g not in VDB_GRIDS for g in grids):
+            raise OutputError(f"vdb grids {list(grids)!r}: expected density plus any of {', '.join(VDB_GRIDS[1:])}")
+        self.values["grids"] = grids
 
+    def files(self, step: int) -> list[str]:
+        return [f"exports/density_{step:05d}.vdb"]
 
-def _offset_coords(offsets: np.ndarray, log2: int) -> np.ndarray:
-    """Node-local (x, y, z) of child offsets (x-major)."""
-    m = (1 << log2) - 1
-    return np.stack([(offsets >> (2 * log2)) & m, (offsets >> log2) & m, offsets & m], axis=1)
-
-
-def read_vdb(path: str | os.PathLike[str]) -> tuple[dict[str, VdbGrid], dict[str, Any]]:
-    """The float grids of an OpenVDB file, by name, and the file-level metadata.
-
-    Reads what ``write_vdb`` writes; other files with float 5-4-3 trees, uncompressed or zip (not Blosc).
-    """
-    r = _Reader(Path(path).read_bytes())
-    magic, version, _major, _minor, _has_offsets = r.unpack("qIIIB")
-    if magic != MAGIC:
-        raise ValueError(f"{path} is not a VDB file")
-    if not 222 <= version <= FILE_VERSION:
-        raise ValueError(f"{path}: VDB file version {version} is not supported (222-{FILE_VERSION})")
-    r.take(36)  # uuid
-    file_meta = r.metamap()
-    (n_grids,) = r.unpack("I")
-    grids: dict[str, VdbGrid] = {}
-    for _ in range(n_grids):
-        unique_name, grid_type, parent = r.string(), r.string(), r.string()
-        _grid_pos, _block_pos, end_pos = r.unpack("3q")
-        half = grid_type.endswith(HALF_SUFFIX)
-        base_type = grid_type[:-len(HALF_SUFFIX)] if half else grid_type
-        if base_type != GRID_TYPE or parent:
-            r.buf.seek(end_pos)  # not a float 5-4-3 grid (or an instance): skip it
-            continue
-        (flags,) = r.unpack("I")
-        meta = r.metamap()
-        map_type = r.string()
-        if map_type in ("UniformScaleTranslateMap", "ScaleTranslateMap"):
-            doubles = r.unpack("18d")
-            translation, scale = doubles[0:3], doubles[3:6]
-        elif map_type in ("UniformScaleMap", "ScaleMap"):
-            translation, scale = (0.0, 0.0, 0.0), r.unpack("15d")[0:3]
-        elif map_type == "TranslationMap":
-            translation, scale = r.unpack("3d"), (1.0, 1.0, 1.0)
-        else:
-            raise ValueError(f"{path}: transform {map_type} is not supported by read_vdb")
-        grid = _read_tree(r, flags, half)
-        grid.name = unique_name.split("\x1e")[0]
-        grid.grid_type, grid.metadata = base_type, meta
-        grid.scale, grid.translation, grid.map_type = tuple(scale), tuple(translation), map_type
-        grids[unique_name] = grid
-        r.buf.seek(end_pos)
-    return grids, file_meta
-
-
-def _read_tree(r: _Reader, flags: int, half: bool) -> VdbGrid:
-    (buffer_count,) = r.unpack("i")
-    if buffer_count != 1:
-        raise ValueError(f"VDB tree with {buffer_count} buffers is not supported")
-    background, n_tiles, n_children = r.unpack("fII")
-    tiles: list[tuple[tuple[int, int, int], int, float, bool]] = []
-    for _ in range(n_tiles):
-        x, y, z, value, on = r.unpack("3if?")
-        tiles.append(((x, y, z), 1 << UPPER_TOTAL, value, on))
-    uppers: list[tuple[tuple[int, int, int], list[tuple[int, int, int]]]] = []
-    leaf_masks: dict[tuple[int, int, int], np.ndarray] = {}
-    for _ in range(n_children):
-        origin = r.unpack("3i")
-        leaf_order: list[tuple[int, int, int]] = []
-        _read_internal(r, np.array(origin, np.int64), LOG2_UPPER, UPPER_TOTAL, flags, half, background, tiles,
-                       leaf_order, leaf_masks)
-        uppers.append((origin, leaf_order))
-    # buffers follow OpenVDB's in-memory order: root children sorted by origin, each depth-first by offset
-    # (which is also the topology's order inside a root child)
-    leaves: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
-    for _, leaf_order in sorted(uppers, key=lambda u: u[0]):
-        for o in leaf_order:
-            mask = _unpack_mask(r.take(64), 512)
-            if (mask != leaf_masks[o]).any():
-                raise ValueError(f"VDB leaf {o}: buffer value mask differs from the topology's")
-            values = r.node_values(512, mask, flags, half, background)
-            leaves[o] = (values.reshape(8, 8, 8), mask.reshape(8, 8, 8))
-    return VdbGrid(name="", grid_type="", half=half, background=float(background), metadata={},
-                   scale=(1.0, 1.0, 1.0), translation=(0.0, 0.0, 0.0), map_type="", leaves=leaves, tiles=tiles)
-
-
-def _read_internal(r: _Reader, origin: np.ndarray, log2: int, total: int, flags: int, half: bool,
-                   background: float, tiles: list, leaf_order: list, leaf_masks: dict) -> None:
-    size = 1 << (3 * log2)
-    child_mask = _unpack_mask(r.take(size // 8), size)
-    value_mask = _unpack_mask(r.take(size // 8), size)
-    values = r.node_values(size, value_mask, flags, half, background)
-    child_total = total - log2
-    width = 1 << child_total
-    tile_offsets = np.nonzero(~child_mask & ((values != background) | value_mask))[0]
-    for off, xyz in zip(tile_offsets, _offset_coords(tile_offsets, log2)):
-        tiles.append((tuple(int(c) for c in origin + xyz * width), width, float(values[off]), bool(value_mask[off])))
-    child_offsets = np.nonzero(child_mask)[0]
-    for xyz in _offset_coords(child_offsets, log2):
-        child_origin = origin + xyz * width
-        if child_total == LEAF_TOTAL:
-            key = tuple(int(c) for c in child_origin)
-            leaf_masks[key] = _unpack_mask(r.take(64), 512)
-            leaf_order.append(key)
-        else:
-            _read_internal(r, child_origin, LOG2_INNER, child_total, flags, half, background, tiles,
-                           leaf_order, leaf_masks)
+    def write(self, frame: Frame, folder: Path) -> None:
+        cloud = frame.cloud
+        grids = {"density": frame.density()}
+        if "level" in self.values["grids"]:
+            grids["level"] = frame.mean(cloud.level.astype(np.float32))
+        if "temperature" in self.values["grids"]:
+            grids["temperature"] = frame.mean(cloud.temperature)
+        write_vdb(folder / self.files(cloud.step)[0], grids, grid=frame.grid, half=self.values["half"],
+                  metadata={"scene": frame.scene_name, "step": int(cloud.step)},
+                  file_uuid=uuid.uuid5(uuid.NAMESPACE_URL, f"cumuliform:{frame.run_id}:{cloud.step}"))

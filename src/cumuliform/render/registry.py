@@ -1,0 +1,56 @@
+"""The renderers a run can use, by name: each turns a density grid, a camera and the lights into linear radiance.
+
+``RENDERERS`` is the one place they are listed; ``[render] renderer`` and ``--renderer`` choose among them, and
+the run's memory estimate takes each one's own need.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from cumuliform.grid import GridSpec
+from cumuliform.render.camera import Camera
+from cumuliform.render.lights import Ground, Sky, Sun  # noqa: F401 (Ground: in Lights)
+from cumuliform.render.params import RenderParams
+
+__all__ = ["RENDERERS", "Lights", "Renderer"]
+
+Lights = tuple[Sun, Sky, "Ground | None"]
+
+
+@dataclass(frozen=True)
+class Renderer:
+    name: str
+    render: Callable[[np.ndarray, GridSpec, Camera, Lights, RenderParams, int, int], np.ndarray]
+    """render(density, grid, camera, lights, params, threads, seed) -> (height, width, 3) float32 radiance."""
+    bytes_per_pixel: int
+    """Scratch memory per pixel and per voxel (measured with tracemalloc for the builtin renderer: rays, linear
+    and tone-mapped images; optical depths towards the sun and up, a reordered density)."""
+    bytes_per_voxel: int
+
+    def memory(self, pixels: int, voxels: int) -> int:
+        return self.bytes_per_pixel * pixels + self.bytes_per_voxel * voxels
+
+
+def _builtin(density, grid, camera, lights, params, threads, seed) -> np.ndarray:
+    from cumuliform.render.renderer import render
+
+    sun, sky, ground = lights
+    return render(density, grid, camera, sun, sky, ground, params.shading, params.settings(threads))
+
+
+def _mitsuba(density, grid, camera, lights, params, threads, seed) -> np.ndarray:
+    from cumuliform.render.mitsuba_reference import render_mitsuba
+
+    sun, sky, ground = lights
+    return render_mitsuba(density, grid, camera, sun, params.settings(threads), max_depth=params.mitsuba_max_depth,
+                          spp=params.mitsuba_spp, seed=seed, sky=sky, ground=ground)
+
+
+RENDERERS: dict[str, Renderer] = {
+    "builtin": Renderer("builtin", _builtin, 136, 12),
+    "mitsuba": Renderer("mitsuba", _mitsuba, 136, 12),  # Mitsuba's own memory is its own; ours is the same scratch
+}
