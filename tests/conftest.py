@@ -1,5 +1,21 @@
 import pytest
 
+_SLOW_MODULES = {"test_cluster.py", "test_primitive_simulation.py", "test_render_mitsuba.py"}
+
+
+def pytest_collection_modifyitems(items):
+    """Markers by what a test needs, so a quick loop can leave them out (``-m "not slow and not mitsuba"``)."""
+    for item in items:
+        module = item.path.name
+        if module in _SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+        if module == "test_render_mitsuba.py" or "mitsuba" in item.name:
+            item.add_marker(pytest.mark.mitsuba)
+        if module == "test_export_blender.py":
+            item.add_marker(pytest.mark.blender)
+        if "openvdb" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.openvdb)
+
 
 @pytest.fixture(autouse=True)
 def _private_cache(tmp_path, monkeypatch):
