@@ -50,3 +50,21 @@ def test_vapour_and_condensation_particles_api(simulations):
     frame = sim.step(420)
     assert frame.positions.dtype == np.float32
     assert set(np.unique(frame.level)) <= set(range(1, sim.scene.mapping.max_level + 1))
+
+
+@pytest.mark.parametrize("name", [*TABLE_1, "fig9"])
+def test_clouds_stand_on_the_condensation_level_and_deeper_levels_build_them(simulations, name):
+    """Issue 11's measures, in every preset, early in the growth and at the last step: each level-1 copy's base
+    (1st percentile of its cloudy particles) within 50 m of the height where its source condensed, the bases of a
+    step spread by at most 30 m, at most 0.5 % of any copy's cloud water more than 100 m below its family's
+    level-1 base, no particle below the ground."""
+    from cumuliform.report import base_report
+
+    sim = simulations[name]
+    for t in (sim.record.first_condensation_step + 60, sim.steps):
+        report = base_report(sim, t)
+        assert report["level1_copies"] > 0
+        assert report["level1_base_minus_condensation_m"]["max_abs"] <= 50.0, report
+        assert report["level1_base_std_m"] <= 30.0, report
+        assert report["worst_share_of_water_100m_below_family_base"] <= 0.005, report
+        assert report["particles_below_ground"] == 0, report

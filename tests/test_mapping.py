@@ -7,7 +7,7 @@ import pytest
 
 from cumuliform.atmosphere import AtmosphereParams, simulate
 from cumuliform.mapping import (CloudMapper, MappingError, MappingParams, PrimitiveFrames, build_genealogy,
-                                source_positions)
+                                cloud_base_per_frame, source_positions)
 from cumuliform.noise import fbm_noise
 from cumuliform.primitive.primitive_set import PrimitiveSet
 
@@ -115,6 +115,18 @@ def test_eq15_sources_are_existing_particles(world):
     assert np.all(g.t0[parents] <= g.t0[deeper]) and np.all(g.level[parents] == g.level[deeper] - 1)
     s_parent = g.speed[parents] * (g.t0[deeper] - g.t0[parents])
     assert np.all(g.parent_particle[deeper] < frames.count_at(s_parent))
+    # and cloud particles of their parents: clouds build clouds, not the clear air under them
+    frame = frames.frame_of(s_parent)[0]
+    assert np.all(frames.cloud_water[frame, g.parent_particle[deeper]] > 1e-5)
+
+
+def test_copies_below_the_minimum_size_are_counted_but_not_made(world):
+    density, atmosphere, record, frames, params, g = world
+    assert g.skipped.sum() == 0 and g.size.min() >= params.min_size
+    strict = MappingParams(**{**params.__dict__, "min_size": float(np.median(g.size[g.level == 1]))})
+    fewer = build_genealogy(strict, record, frames, density, atmosphere.cell_size_m)
+    assert fewer.skipped[0] > 0 and fewer.size.min() >= strict.min_size
+    assert fewer.copy_counts[-1, 0] + fewer.skipped[0] == g.copy_counts[-1, 0]  # the same sources were selected
 
 
 def test_eq16_size_and_speed_follow_the_map_under_the_source(world):
@@ -141,20 +153,55 @@ def test_eq10_eq11_positions_by_hand(world):
         f0 = int(math.floor(s)); f1 = min(f0 + 1, frames.n_frames - 1); w = s - f0
         checked_fractional += w > 0.05
         n = frames.counts[f0]
-        pf = frames.positions[f0, :n] * (1 - w) + frames.positions[f1, :n] * w - frames.anchor
+        anchor = frames.anchor_at(np.array([s]))[0]  # the cloud base at s (test_anchor_... holds it)
+        pf = frames.positions[f0, :n] * (1 - w) + frames.positions[f1, :n] * w - anchor
         ps = source_positions(t, np.array([c]), g, record, frames)[0]
-        expected = ps + g.size[c] * pf
+        # below the base the clear column is squeezed so that it ends on the ground at the lowest
+        below = min(g.size[c], max(ps[2], 0) / anchor[2])
+        expected = ps + pf * np.where(pf[:, 2:] < 0, [g.size[c], g.size[c], below], g.size[c])
         np.testing.assert_allclose(frame.positions[frame.offsets[k]:frame.offsets[k + 1]], expected, atol=2e-3)
     assert checked_fractional >= 2
 
 
-def test_anchor_puts_a_copy_base_on_its_source():
+def test_anchor_follows_the_cloud_base_of_every_frame():
     primitive = _primitive()
     frames = PrimitiveFrames.from_primitive(primitive)
     from cumuliform.primitive.primitive_set import growth_curves
-    base = growth_curves(primitive)["cloud_base_m"][primitive.n_frames // 2:]
-    np.testing.assert_allclose(frames.anchor, [0.0, 0.0, np.nanmedian(base)], rtol=1e-6)
-    assert 1000.0 < frames.anchor[2] < 1100.0  # the synthetic cloud condenses above 1 km
+    base = growth_curves(primitive)["cloud_base_m"]
+    anchor = frames.anchor_at(np.arange(primitive.n_frames))
+    np.testing.assert_allclose(anchor[:, 2], base)
+    np.testing.assert_array_equal(anchor[:, :2], 0.0)
+    assert (1000.0 < anchor[:, 2]).all() and (anchor[:, 2] < 1100.0).all()
+    # between frames: the base of the interpolated cloud (1st percentile of the interpolated cloudy heights)
+    for s in (2.3, 7.65):
+        f, w = int(s), np.float32(s - int(s))
+        n = frames.counts[f]
+        z = frames.positions[f, :n, 2] + w * (frames.positions[f + 1, :n, 2] - frames.positions[f, :n, 2])
+        q = frames.cloud_water[f, :n] + w * (frames.cloud_water[f + 1, :n] - frames.cloud_water[f, :n])
+        assert frames.anchor_at(np.array([s]))[0, 2] == pytest.approx(np.percentile(z[q > 1e-5], 1), abs=1e-3)
+    # frames without cloud take the base of the cloud about to grow (or, at the end, the last one)
+    nan = np.nan
+    np.testing.assert_array_equal(cloud_base_per_frame(np.array([nan, nan, 5.0, 7.0, nan])), [5, 5, 5, 7, 7])
+    np.testing.assert_array_equal(cloud_base_per_frame(np.array([nan, nan])), [0, 0])
+
+
+def test_level1_copies_stand_on_their_condensation_height_and_nothing_goes_below_ground(world):
+    _, _, record, frames, params, g = world
+    mapper = CloudMapper(g, record, frames)
+    level1 = np.flatnonzero(g.level == 1)
+    for t in (int(g.t0[level1].max()) + 5, STEPS):
+        cloud = mapper.step(t)
+        assert cloud.positions[:, 2].min() >= 0.0
+        water = cloud.cloud_water
+        for k, c in enumerate(cloud.copies):
+            if g.level[c] != 1:
+                continue
+            run = slice(cloud.offsets[k], cloud.offsets[k + 1])
+            cloudy = cloud.positions[run][water[run] > 1e-5, 2]
+            height = record.condensation_height[record.condensation_order[g.parent[c]]]
+            # on it, up to the interpolation between this coarse primitive's frames (40 m of rise apart, water
+            # switching on at 1 km: a percentile of lerps is not the lerp of percentiles)
+            assert abs(np.percentile(cloudy, 1) - height) < 50.0
 
 
 def test_level2_source_moves_with_its_parent_particle(world):

@@ -398,6 +398,16 @@ class VapourRecord:
             positions[far, 2] = z
         return VapourState(positions, uz, tv)
 
+    def cloud_base_positions(self, step: int, particles: NDArray[np.integer]) -> FloatArray:
+        """Where the cloud a condensation particle starts stands at a step: at the height where the particle
+        condensed, carried only by the wind there (the particle itself keeps rising; a cloud's base stays on the
+        condensation level). Particles not yet condensed: their own position."""
+        positions = self.positions(step, particles)
+        ids = np.asarray(particles)
+        done = (self.condensed_step[ids] >= 0) & (self.condensed_step[ids] <= step)
+        positions[done, 2] = self.condensation_height[ids[done]]
+        return positions
+
     def _from_checkpoint(self, step: int, ranks: NDArray[np.int64]) -> VapourState:
         k = step // self.checkpoint_every
         start = self.checkpoints[k][ranks]

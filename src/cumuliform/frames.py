@@ -29,7 +29,7 @@ from cumuliform.render.camera import Camera
 from cumuliform.render.params import RenderParams
 from cumuliform.volume import SplatWorkspace, animation_grid, sample_steps, splat_with_loss, weighted_mean
 
-FRAME_FORMAT_VERSION = 4
+FRAME_FORMAT_VERSION = 5
 """Bumped when a change to simulation or rendering changes the pictures, so old frames are not reused."""
 
 DENSITY_GRIDS = 2

@@ -25,7 +25,7 @@ from numba import njit, prange
 from cumuliform.atmosphere import VapourRecord
 from cumuliform.cloudstep import CloudStep, StepBuffers
 from cumuliform.primitive.params import PrimitiveParams
-from cumuliform.primitive.primitive_set import PrimitiveSet, growth_curves
+from cumuliform.primitive.primitive_set import CLOUDY, PrimitiveSet
 from cumuliform.validation import check
 
 COUNT_RULES = ("primitives", "literal")
@@ -53,6 +53,9 @@ class MappingParams:
     """R0 of eq. (16): a copy above a cell of density f is scaled by R = R0 f."""
     speed_scale: float = 2.0
     """A0 of eq. (16): a copy above a cell of density f plays the primitive A = 1 + A0 f times as fast."""
+    min_size: float = 0.1
+    """Smallest R of a copy that is made: a selected source whose R falls below it is counted but makes no copy
+    (at 0.1 the default primitive's cloud is 90 m wide and 250 m deep, about one voxel of a field's grid)."""
     count_rule: Literal["primitives", "literal"] = "primitives"
     """How eq. (13) counts level-(L-1) cloud particles for L >= 2: "literal" uses Nc[L-1](t) as printed, which
     multiplies counts by thousands per level; "primitives" (default) counts them in whole primitives,
@@ -70,7 +73,7 @@ class MappingParams:
         for name in ("first_window_steps", "level_delay_steps"):
             value = getattr(self, name)
             _check(isinstance(value, int) and value >= 0, name, value, "a whole number of steps >= 0")
-        for name in ("size_scale", "speed_scale"):
+        for name in ("size_scale", "speed_scale", "min_size"):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
         _check(self.count_rule in COUNT_RULES, "count_rule", self.count_rule, f"one of {COUNT_RULES}")
@@ -100,18 +103,86 @@ MAX_CLOUD_PARTICLES = 400_000_000
 positions): the literal reading of eq. (13) reaches it within two levels."""
 
 
+ANCHOR_SUBSTEPS = 32
+"""Cloud bases tabulated per frame of the primitive. A copy between frames interpolates positions and water; its
+base (a percentile of the interpolated cloudy heights) moves by up to 130 m between frames (new layers condense at
+the base every 13 s in the default primitive) and jumps wherever one low particle's water crosses the cloudy
+threshold. Measured on the default primitive against the exact base at 20,000 random s: the table at 32 per frame
+is within 9 m at the 99th percentile and 33 m at worst once the cloud has about 1,000 particles."""
+
+YOUNG_FRAMES = 40
+"""Below this frame the anchor is computed exactly for each copy: a young cloud's base is its lowest few
+particles, and the table misses their jumps by up to 94 m. Young copies hold few particles, so this is cheap."""
+
+
+def _interpolated_bases(primitive: PrimitiveSet) -> tuple[np.ndarray, np.ndarray]:
+    """(s, base): the base (1st percentile of the cloudy heights) of the primitive interpolated as copies
+    interpolate it, at s = k / ANCHOR_SUBSTEPS; NaN where there is no cloud."""
+    s = np.arange((primitive.n_frames - 1) * ANCHOR_SUBSTEPS + 1) / ANCHOR_SUBSTEPS
+    return s, _bases_kernel(np.ascontiguousarray(primitive.positions[:, :, 2]),
+                            np.ascontiguousarray(primitive.cloud_water), primitive.counts(), s, CLOUDY)
+
+
+@njit(cache=True, parallel=True)
+def _bases_kernel(heights, water, counts, samples, cloudy):
+    frames = heights.shape[0]
+    bases = np.full(samples.size, np.nan)
+    for k in prange(samples.size):
+        f0 = min(int(samples[k]), frames - 1)
+        f1 = min(f0 + 1, frames - 1)
+        w = np.float32(samples[k] - f0)
+        n = counts[f0]
+        z = np.empty(n)
+        m = 0
+        for i in range(n):
+            if water[f0, i] + w * (water[f1, i] - water[f0, i]) > cloudy:
+                z[m] = heights[f0, i] + w * (heights[f1, i] - heights[f0, i])
+                m += 1
+        if m:
+            bases[k] = np.percentile(z[:m], 1.0)
+    return bases
+
+
+def _source_candidates(primitive: PrimitiveSet, frame: int) -> np.ndarray:
+    """The particles of a frame that may carry a deeper copy: cloudy, and not in the 1 % under the cloud base (a
+    child stands on its source, so one there would hang its own cloud below its family's)."""
+    water = primitive.frame_cloud_water(frame)
+    heights = primitive.frame_positions(frame)[:, 2]
+    cloudy = water > CLOUDY
+    if not cloudy.any():
+        return np.zeros(0, np.int32)
+    base = np.percentile(heights[cloudy], 1)
+    return np.flatnonzero(cloudy & (heights >= base)).astype(np.int32)
+
+
+def cloud_base_per_frame(base: np.ndarray) -> np.ndarray:
+    """The cloud base at every entry: its own where there is cloud, else the nearest later one's (the cloud the
+    copy is about to grow), else the last known; 0 for a primitive that never makes cloud."""
+    base = np.asarray(base, np.float64)
+    known = np.flatnonzero(np.isfinite(base))
+    if known.size == 0:
+        return np.zeros(base.size)
+    later = np.searchsorted(known, np.arange(base.size))
+    return base[known[np.minimum(later, known.size - 1)]]
+
+
 @dataclass(frozen=True)
 class PrimitiveFrames:
     """The primitive as the mapping sees it: positions relative to its anchor, counts per frame.
 
-    The anchor is the centre of the primitive's cloud base (its source on the ground, lifted to the median height
-    of the cloud base), so a copy's base sits on its source particle: level-1 copies stand on the condensation
-    level, which keeps the field's bases flat.
+    The anchor is the centre of the primitive's cloud base at each moment (x, y of its source on the ground, z the
+    1st percentile of its cloudy particles' heights, tabulated at ``ANCHOR_FRACTIONS`` of every frame as a copy
+    between frames interpolates them; before the first cloud, the base of the cloud about to grow), so a copy's
+    cloud base sits on its source at every step: level-1 copies stand on the condensation level, which keeps the
+    field's bases flat while the clouds grow upward.
     """
 
     positions: np.ndarray  # (F, N, 3) float32, metres, relative to the source on the ground (memory-mapped)
     counts: np.ndarray  # (F,) int64: Nf(s)
-    anchor: np.ndarray  # (3,) float32
+    anchor: np.ndarray  # (K, 3) float64: the cloud base's centre at fractional frames anchor_s
+    anchor_s: np.ndarray  # (K,) ascending
+    young: tuple[np.ndarray, np.ndarray]  # heights and water of the frames below YOUNG_FRAMES + 1, for exact bases
+    cloudy: tuple[np.ndarray, ...] = ()  # per frame, int32 indices of the cloud particles that may carry copies
     cloud_water: np.ndarray | None = None  # (F, N) float32 kg/kg (memory-mapped), for rendering density
     temperature: np.ndarray | None = None  # (F, N) float32 K (memory-mapped), for an exported temperature grid
     spacing_m: float = PrimitiveParams().spacing_m  # the lattice the particles were emitted on
@@ -119,12 +190,16 @@ class PrimitiveFrames:
 
     @classmethod
     def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
-        base = growth_curves(primitive)["cloud_base_m"]
-        later = base[primitive.n_frames // 2:]
-        height = float(np.nanmedian(later)) if np.isfinite(later).any() else 0.0
+        samples, bases = _interpolated_bases(primitive)
+        anchor = np.zeros((samples.size, 3))
+        anchor[:, 2] = cloud_base_per_frame(bases)
+        cloudy = tuple(_source_candidates(primitive, f) for f in range(primitive.n_frames))
         spacing = float(primitive.params.get("spacing_m", PrimitiveParams().spacing_m))
-        return cls(primitive.positions, primitive.counts(), np.array([0.0, 0.0, height], np.float32),
-                   primitive.cloud_water, primitive.temperature, spacing, float(primitive.frame_dt_s))
+        end = min(YOUNG_FRAMES + 1, primitive.n_frames)
+        young = (np.ascontiguousarray(primitive.positions[:end, :, 2]),
+                 np.ascontiguousarray(primitive.cloud_water[:end]))
+        return cls(primitive.positions, primitive.counts(), anchor, samples, young, cloudy, primitive.cloud_water,
+                   primitive.temperature, spacing, float(primitive.frame_dt_s))
 
     @property
     def n_frames(self) -> int:
@@ -145,12 +220,27 @@ class PrimitiveFrames:
         """Nf at fractional frames s (the particles born by floor(s))."""
         return self.counts[self.frame_of(s)[0]]
 
+    def anchor_at(self, s: np.ndarray) -> np.ndarray:
+        """(k, 3) anchors at fractional frames s (held at the last frame past the end)."""
+        s = np.clip(np.asarray(s, np.float64), 0.0, self.n_frames - 1)
+        out = np.stack([np.interp(s, self.anchor_s, self.anchor[:, axis]) for axis in range(3)], axis=1)
+        young = s < min(YOUNG_FRAMES, self.n_frames - 1)
+        if young.any():
+            exact = _bases_kernel(*self.young, self.counts, s[young], CLOUDY)
+            out[young, 2] = np.where(np.isnan(exact), out[young, 2], exact)
+        return out
+
     def particle_positions(self, particles: np.ndarray, s: np.ndarray) -> np.ndarray:
         """Anchored positions (k, 3) of primitive particles ``particles`` at fractional frames ``s`` (one each)."""
         f0, f1, w = self.frame_of(s)
         p0 = self.positions[f0, particles]
         p1 = self.positions[f1, particles]
-        return p0 + w[:, None] * (p1 - p0) - self.anchor
+        return p0 + w[:, None] * (p1 - p0) - self.anchor_at(s)
+
+    def cloudy_count_at(self, s: np.ndarray) -> np.ndarray:
+        """Cloudy particles at fractional frames s (those of frame floor(s))."""
+        sizes = np.array([c.size for c in self.cloudy], np.int64)
+        return sizes[self.frame_of(s)[0]]
 
 
 @dataclass(frozen=True)
@@ -169,6 +259,7 @@ class Genealogy:
     max_level_reached: np.ndarray  # (n_steps + 1,) int8: Lmax at each step
     cloud_counts: np.ndarray  # (n_steps + 1, levels) int64: Nc[L](t)
     copy_counts: np.ndarray  # (n_steps + 1, levels) int64: copies of level L selected by t
+    skipped: np.ndarray  # (levels,) int64: sources selected whose copy would be smaller than min_size
 
     @property
     def n_copies(self) -> int:
@@ -178,7 +269,7 @@ class Genealogy:
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.level, self.parent, self.parent_particle, self.t0, self.speed,
                                       self.size, self.cell, self.max_level_reached, self.cloud_counts,
-                                      self.copy_counts))
+                                      self.copy_counts, self.skipped))
 
 
 def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: VapourRecord,
@@ -192,15 +283,35 @@ def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: V
     out = np.empty((copies.size, 3))
     first = genealogy.level[copies] == 1
     if first.any():
-        out[first] = record.positions(t, record.condensation_order[genealogy.parent[copies[first]]])
+        out[first] = record.cloud_base_positions(t, record.condensation_order[genealogy.parent[copies[first]]])
     deeper = ~first
     if deeper.any():
         children = copies[deeper]
-        parents = genealogy.parent[children].astype(np.int64)
-        s = genealogy.speed[parents] * (t - genealogy.t0[parents])
-        offset = primitive.particle_positions(genealogy.parent_particle[children], s)
-        out[deeper] = source_positions(t, parents, genealogy, record, primitive) + genealogy.size[parents, None] * offset
+        out[deeper] = particle_of_copy(t, genealogy.parent[children].astype(np.int64),
+                                       genealogy.parent_particle[children], genealogy, record, primitive)
     return out
+
+
+def particle_of_copy(t: int, copies: np.ndarray, particles: np.ndarray, genealogy: Genealogy, record: VapourRecord,
+                     primitive: PrimitiveFrames) -> np.ndarray:
+    """Positions (k, 3) at step t of primitive particle ``particles[i]`` of copy ``copies[i]`` (eq. 10), as the
+    mapping kernel places it."""
+    s = genealogy.speed[copies] * (t - genealogy.t0[copies])
+    offset = primitive.particle_positions(particles, s)
+    sources = source_positions(t, copies, genealogy, record, primitive)
+    size = genealogy.size[copies].astype(np.float64)
+    vertical = np.where(offset[:, 2] < 0, below_base_scale(size, sources[:, 2], primitive.anchor_at(s)[:, 2]), size)
+    return sources + offset * np.stack([size, size, vertical], axis=1)
+
+
+def below_base_scale(size: np.ndarray, source_z: np.ndarray, anchor_z: np.ndarray) -> np.ndarray:
+    """The vertical scale of a copy's clear column below its cloud base: R, or less where R would reach below the
+    ground (the primitive's column ends at its own ground, ``anchor_z`` below its base: it then ends at ours)."""
+    size = np.asarray(size, np.float64)
+    room = np.maximum(np.asarray(source_z, np.float64), 0.0)
+    anchor_z = np.asarray(anchor_z, np.float64)
+    limit = np.divide(room, anchor_z, out=np.full(size.shape, np.inf), where=anchor_z > 0)
+    return np.minimum(size, limit)
 
 
 _COLUMNS = {"level": np.int8, "parent": np.int32, "parent_particle": np.int32, "t0": np.int32,
@@ -227,9 +338,10 @@ class _Copies:
         return self._arrays
 
     def genealogy(self, n_steps: int, first_condensation_step: int, max_level_reached: np.ndarray,
-                  cloud_counts: np.ndarray, copy_counts: np.ndarray) -> Genealogy:
+                  cloud_counts: np.ndarray, copy_counts: np.ndarray, skipped: np.ndarray) -> Genealogy:
         return Genealogy(**self.arrays, n_steps=n_steps, first_condensation_step=first_condensation_step,
-                         max_level_reached=max_level_reached, cloud_counts=cloud_counts, copy_counts=copy_counts)
+                         max_level_reached=max_level_reached, cloud_counts=cloud_counts, copy_counts=copy_counts,
+                         skipped=skipped)
 
 
 def build_genealogy(params: MappingParams, record: VapourRecord, primitive: PrimitiveFrames, density: np.ndarray,
@@ -248,6 +360,7 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
     ts1 = record.first_condensation_step
     copies = _Copies()
     selected = np.zeros(levels + 1, np.int64)
+    skipped = np.zeros(levels, np.int64)
     cloud_counts = np.zeros((n_steps + 1, levels), np.int64)
     copy_counts = np.zeros((n_steps + 1, levels), np.int64)
     max_level_reached = np.zeros(n_steps + 1, np.int8)
@@ -275,30 +388,39 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
             new = target - selected[level]
             if new <= 0 or pool == 0:
                 continue
-            draws = rng.integers(0, pool, new)
             if level == 1:
-                parents, parent_particles = draws, np.full(new, -1)
-                sources = record.positions(t, record.condensation_order[draws])
+                parents, parent_particles = rng.integers(0, pool, new), np.full(new, -1)
+                sources = record.cloud_base_positions(t, record.condensation_order[parents])
             else:
-                cumulative = np.cumsum(counts[candidates])
-                which = np.searchsorted(cumulative, draws, side="right")
+                # a cloud particle of a parent: a copy with probability in proportion to its cloudy particles,
+                # then one of those (the clear column under a cloud is not where clouds build)
+                a = copies.arrays
+                parent_s = a["speed"][candidates] * (t - a["t0"][candidates])
+                cloudy = primitive.cloudy_count_at(parent_s)
+                if cloudy.sum() == 0:
+                    continue
+                cumulative = np.cumsum(cloudy)
+                which = np.searchsorted(cumulative, rng.integers(0, cumulative[-1], new), side="right")
                 parents = candidates[which]
-                parent_particles = draws - (cumulative[which] - counts[parents])
-                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts)
-                s = genealogy.speed[parents] * (t - genealogy.t0[parents])
-                sources = (source_positions(t, parents, genealogy, record, primitive)
-                           + genealogy.size[parents, None] * primitive.particle_positions(parent_particles, s))
+                frames = primitive.frame_of(parent_s[which])[0]
+                parent_particles = np.array([primitive.cloudy[f][rng.integers(0, primitive.cloudy[f].size)]
+                                             for f in frames], np.int64)
+                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped)
+                sources = particle_of_copy(t, parents, parent_particles, genealogy, record, primitive)
             ix = np.clip(np.floor(sources[:, 0] / cell_size_m).astype(np.int64), 0, nx - 1)
             iy = np.clip(np.floor(sources[:, 1] / cell_size_m).astype(np.int64), 0, ny - 1)
             f = density[iy, ix]
-            copies.add(level=np.full(new, level), parent=parents, parent_particle=parent_particles,
-                       t0=np.full(new, t), speed=1.0 + params.speed_scale * f, size=params.size_scale * f,
-                       cell=np.stack([ix, iy], axis=1))
+            size = params.size_scale * f
+            made = size >= params.min_size
+            copies.add(level=np.full(made.sum(), level), parent=parents[made], parent_particle=parent_particles[made],
+                       t0=np.full(made.sum(), t), speed=1.0 + params.speed_scale * f[made], size=size[made],
+                       cell=np.stack([ix, iy], axis=1)[made])
             selected[level] += new
+            skipped[level - 1] += new - made.sum()
             counts = particles_now(t)
         level_of = copies.arrays["level"]
         cloud_counts[t] = np.bincount(level_of - 1, weights=counts, minlength=levels)[:levels] if counts.size else 0
-        copy_counts[t] = selected[1:]
+        copy_counts[t] = selected[1:] - skipped
         if lmax < levels and cloud_counts[t, lmax - 1] > 0:
             lmax += 1
         max_level_reached[t] = lmax
@@ -308,7 +430,7 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                 f"(count_rule = {params.count_rule!r}); lower selection_ratio or max_level")
         if progress is not None:
             progress(t + 1, n_steps + 1)
-    return copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts)
+    return copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped)
 
 
 _BLOCK = 48
@@ -316,13 +438,15 @@ _BLOCK = 48
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, out):
-    """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor) for i < counts[c].
+def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, below, out):
+    """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor_c) for i < counts[c],
+    except that heights below the copy's source are scaled by below_c instead of R_c (``below_base_scale``).
 
     Written as out = S + ca P[f0] + cb P[f1] over flat runs of floats, where S is the copy's xyz constant tiled
     over a block of 16 particles: a fixed-length inner loop without the stride-3 pattern, which the compiler
     vectorises (a plain xyz loop ran at a third of NumPy's copy speed, this one at about its speed). A copy held
-    at a frame (w = 0: every copy past the primitive's end) reads one frame, not two.
+    at a frame (w = 0: every copy past the primitive's end) reads one frame, not two. Copies whose clear column
+    would reach below the ground take a second pass over their heights.
     """
     for c in prange(counts.shape[0]):
         n3 = 3 * counts[c]
@@ -334,7 +458,7 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, o
         pattern = np.empty(_BLOCK, np.float32)
         for j in range(0, _BLOCK, 3):
             for axis in range(3):
-                pattern[j + axis] = sources[c, axis] - r * anchor[axis]
+                pattern[j + axis] = sources[c, axis] - r * anchors[c, axis]
         o = out[3 * offsets[c]: 3 * offsets[c] + n3]
         full = n3 - n3 % _BLOCK
         if cb == 0.0:
@@ -347,6 +471,12 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchor, o
                     o[base + j] = pattern[j] + ca * a[base + j] + cb * b[base + j]
         for k in range(full, n3):
             o[k] = pattern[k - full] + ca * a[k] + cb * b[k]
+        if below[c] < r:
+            z0 = np.float32(sources[c, 2])
+            squeeze = np.float32(below[c] / r)
+            for k in range(2, n3, 3):
+                if o[k] < z0:
+                    o[k] = z0 + (o[k] - z0) * squeeze
 
 
 @njit(cache=True, parallel=True, fastmath=True)
@@ -400,8 +530,10 @@ class CloudMapper:
         else:
             out = buffers.get("positions", 3)
         sources = source_positions(t, copies, g, self.record, self.primitive)
-        _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies],
-                    self.primitive.anchor, out)
+        anchors = self.primitive.anchor_at(s)
+        below = below_base_scale(g.size[copies], sources[:, 2], anchors[:, 2]).astype(np.float32)
+        _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies], anchors, below,
+                    out)
         fields = {name: self._field_source(values) for name, values in
                   (("cloud_water", self.primitive.cloud_water), ("temperature", self.primitive.temperature))
                   if values is not None}

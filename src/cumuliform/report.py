@@ -9,7 +9,9 @@ from typing import Any
 import numpy as np
 
 from cumuliform.atomic import save_figure
+from cumuliform.cloudstep import CloudStep
 from cumuliform.hybrid import HybridSimulation
+from cumuliform.primitive.primitive_set import CLOUDY
 
 
 def run_stats(sim: HybridSimulation) -> dict[str, Any]:
@@ -67,3 +69,62 @@ def save_counts_plot(sim: HybridSimulation, path: str | os.PathLike[str]) -> Pat
     ax.legend(fontsize=8, loc="upper left")
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def level1_ancestors(genealogy) -> np.ndarray:
+    """For every copy, the level-1 copy its family grows from (itself for level 1)."""
+    ancestor = np.arange(genealogy.n_copies)
+    deeper = genealogy.level > 1
+    ancestor[deeper] = genealogy.parent[deeper]
+    for _ in range(int(genealogy.level.max(initial=1)) - 2):  # copies come after their parents: climb level by level
+        up = genealogy.level[ancestor] > 1
+        ancestor[up] = genealogy.parent[ancestor[up]]
+    return ancestor
+
+
+def copy_bases(cloud: CloudStep, percentile: float = 1.0) -> np.ndarray:
+    """(k,) the cloud base of each copy of a step: the ``percentile`` of its cloudy particles' heights (NaN for a
+    copy without cloud)."""
+    cloudy = cloud.cloud_water > CLOUDY
+    copy_index = np.repeat(np.arange(cloud.copies.size), np.diff(cloud.offsets))[cloudy]
+    z = cloud.positions[cloudy, 2].astype(np.float64)
+    order = np.lexsort((z, copy_index))
+    copy_index, z = copy_index[order], z[order]
+    starts = np.searchsorted(copy_index, np.arange(cloud.copies.size))
+    ends = np.searchsorted(copy_index, np.arange(cloud.copies.size), side="right")
+    bases = np.full(cloud.copies.size, np.nan)
+    for k in np.flatnonzero(ends > starts):
+        bases[k] = np.percentile(z[starts[k]:ends[k]], percentile)
+    return bases
+
+
+def base_report(sim: HybridSimulation, t: int) -> dict[str, Any]:
+    """How the clouds of step t sit on the condensation level (docs/reproduction.md, issue 11's measures): each
+    level-1 copy's base against the height where its source condensed, the spread of those bases, the share of a
+    copy's cloud water more than 100 m below its family's level-1 base (the worst copy), particles below ground."""
+    g, record = sim.genealogy, sim.record
+    cloud = sim.step(t)
+    bases = copy_bases(cloud)
+    level1 = (cloud.copy_level == 1) & np.isfinite(bases)
+    condensed = record.condensation_height[record.condensation_order[g.parent[cloud.copies[level1]]]]
+    family_base = np.full(g.n_copies, np.nan)
+    family_base[cloud.copies] = bases
+    ancestor = level1_ancestors(g)[cloud.copies]
+    floor = family_base[ancestor] - 100.0
+    per_particle_floor = np.repeat(floor, np.diff(cloud.offsets))
+    weights = cloud.weights.astype(np.float64)
+    low = np.where(cloud.positions[:, 2] < per_particle_floor, weights, 0.0)
+    copy_index = np.repeat(np.arange(cloud.copies.size), np.diff(cloud.offsets))
+    mass = np.bincount(copy_index, weights=weights, minlength=cloud.copies.size)
+    below = np.bincount(copy_index, weights=low, minlength=cloud.copies.size)
+    share = np.divide(below, mass, out=np.zeros(mass.shape), where=mass > 0)
+    offset = bases[level1] - condensed
+    return {
+        "step": t, "level1_copies": int(level1.sum()),
+        "level1_base_minus_condensation_m": {"max_abs": float(np.abs(offset).max(initial=0.0)),
+                                             "mean": float(offset.mean()) if offset.size else 0.0},
+        "level1_base_std_m": float(bases[level1].std()) if level1.any() else 0.0,
+        "level1_base_mean_m": float(bases[level1].mean()) if level1.any() else float("nan"),
+        "worst_share_of_water_100m_below_family_base": float(share.max(initial=0.0)),
+        "particles_below_ground": int((cloud.positions[:, 2] < 0).sum()),
+    }
