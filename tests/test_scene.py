@@ -202,9 +202,9 @@ def test_name_and_description(tmp_path):
 
 
 def test_path_without_suffix_and_pathlib(tmp_path, monkeypatch):
-    (tmp_path / "storm").write_text("[scene]\nsteps = 12\n")
+    (tmp_path / "storm").write_text("[scene]\nsteps = 412\n")
     monkeypatch.chdir(tmp_path)
-    assert load_scene("storm").steps == 12
+    assert load_scene("storm").steps == 412
     assert load_scene(tmp_path / "storm").name == "storm"
 
 
@@ -236,21 +236,21 @@ def test_example_scene_of_the_docs_loads(tmp_path):
     ('[mapping]\ncount_rule = "exact"\n', '[mapping] count_rule = "exact": expected "primitives" or "literal"'),
     ("[atmosphere]\nWp_min = 5\nWp_max = 1\n", "[atmosphere] Wp_max = 1: expected >= Wp_min = 5.0"),
     ("[atmosphere]\ndt_s = 5\n", "[atmosphere] dt_s = 5: expected the primitive's frame_dt_s = 10.0"),
-    ("[primitive]\nparticles = 0\n", "[primitive] particles = 0: expected an integer >= 1"),
+    ("[primitive]\nparticles = 0\n", "[primitive] particles = 0: expected an integer in [1, 1048576] particles"),
     ("[primitive]\nseed = -1\n", "[primitive] seed = -1: expected an integer >= 0"),
     ("[primitive]\nviscosity_m2_s = 1.0\n", "[primitive] unknown key 'viscosity_m2_s'"),
     ('[map]\nkind = "perlin"\n', '[map] kind = "perlin": expected "fbm", "centre" or "image"'),
     ('[map]\nresolution = "300by100"\n', '[map] resolution = "300by100": expected "NXxNY"'),
-    ('[map]\nresolution = "4x4"\n', '[map] resolution = "4x4": expected sides of at least 8'),
+    ('[map]\nresolution = "4x4"\n', '[map] resolution = "4x4": expected (nx, ny) with sides >= 8 cells'),
     ("[map]\nbeta = 7\n", "[map] beta = 7: expected a number in [0, 5]"),
     ('[map]\nkind = "image"\n', "[map] image (not set): expected a path to a picture"),
     ('[map]\nimage = "a.png"\n', '[map] image = "a.png": expected no image with kind = "fbm"'),
     ('[map]\nkind = "image"\nimage = "nope.png"\n', '[map] image = "nope.png": no such picture'),
     ("[paper]\ncloud_particles = -1\n", "[paper] cloud_particles = -1: expected an integer >= 0"),
     ("[renders]\nwidth = 512\n", "unknown table [renders] (did you mean [render]?)"),
-    ("[render]\nwidth = 8\n", "[render] width = 8: expected a whole number >= 16"),
+    ("[render]\nwidth = 8\n", "[render] width = 8: expected an integer in [16, 16384] pixels"),
     ("[render]\nview = \"top\"\n", "[render] view = \"top\""),
-    ("[render]\nsun_elevation_deg = 120\n", "[render] sun_elevation_deg = 120: expected in [-90, 90] degrees"),
+    ("[render]\nsun_elevation_deg = 120\n", "[render] sun_elevation_deg = 120: expected a number in [-90, 90] degrees"),
     ("[mappings]\nmax_level = 4\n", "unknown table [mappings] (did you mean [mapping]?)"),
     ("steps = 500\n", "unknown top-level key 'steps' (did you mean [scene] steps?)"),
     ("scene = 5\n", "scene = 5: expected a table [scene]"),
@@ -305,15 +305,15 @@ def test_round_trip_presets(tmp_path, name):
 
 
 def test_round_trip_everything_changed(tmp_path):
-    (tmp_path / "paint.png").write_bytes(b"")  # only its existence is checked at load time
+    Image.fromarray(np.arange(48, dtype=np.uint8).reshape(6, 8), mode="L").save(tmp_path / "paint.png")
     scene = Scene(
-        name="odd \"name\" \u00e9", description="two\nlines\tand \\ a backslash", figure=3, steps=77, seed=12,
+        name="odd \"name\" \u00e9", description="two\nlines\tand \\ a backslash", figure=3, steps=377, seed=12,
         map=MapSpec(kind="image", image="paint.png", resolution=(40, 30), beta=2.5, seed=4, sigma=0.5,
                     noise_amplitude=0.5),
         atmosphere=dataclasses.replace(AtmosphereParams(), Wp_min=0.5, Wp_max=7.25, height_spread="paper",
                                        Cb_N_per_C=3.1e-5, wind_u_m_s=-2.0),
         mapping=MappingParams(max_level=3, selection_ratio=(0.1, 0.45, 1.0), first_window_steps=70,
-                              level_delay_steps=20, window_steps=(30, 40), size_scale=0.0, count_rule="literal",
+                              level_delay_steps=20, window_steps=(30, 40), size_scale=0.25, count_rule="literal",
                               seed=99),
         primitive=PrimitiveParams(particles=3000, frames=30, seed=5),
         paper=PaperReference(cloud_particles=123, time_s=4.5, frames_shown=(1, 2, 3)),
@@ -396,7 +396,7 @@ def test_reference_documents_every_key():
 
 
 def test_parse_scene_from_text(tmp_path):
-    scene = parse_scene("[scene]\nsteps = 3\n", file="inline", name="mine")
-    assert (scene.name, scene.steps, scene.source) == ("mine", 3, None)
+    scene = parse_scene("[scene]\nsteps = 400\n", file="inline", name="mine")
+    assert (scene.name, scene.steps, scene.source) == ("mine", 400, None)
     with pytest.raises(SceneError, match=r"^inline: \[scene\] steps = 0: expected"):
         parse_scene("[scene]\nsteps = 0\n", file="inline")

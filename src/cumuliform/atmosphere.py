@@ -28,19 +28,24 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from cumuliform.validation import as_int, as_seed, check, is_finite_real
+from cumuliform.declare import Declared, key, rule
+from cumuliform.validation import as_int, as_seed
 
 MAX_PARTICLES = 2**24
 """Largest number of vapour particles a generation may create (about 1 GB of forward-pass state), so a typo in
 Wp_max or the map size fails fast instead of exhausting memory."""
 
-HEIGHT_SPREADS = ("jitter", "paper")
+MAX_HEIGHT_M = 100_000.0
+"""Highest initial height, and the ceiling a scene's vapour particles may rise to: 100 km, the edge of space."""
+
+MAX_WIND_M_S = 100.0
+"""Strongest wind accepted: the fastest jet streams blow at about 100 m/s."""
 
 FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class AtmosphereParams:
+class AtmosphereParams(Declared, table="atmosphere"):
     """Every constant of equations (3)-(9); the paper leaves all but Ce and the lapse rates open.
 
     How the defaults were chosen (a hot, humid summer afternoon with cloud base at 1 km):
@@ -72,68 +77,57 @@ class AtmosphereParams:
       (which only enters as Cb/m and m g) is 1 kg.
     """
 
-    cell_size_m: float = 50.0
-    """Side of a ground cell (m); 300 cells then span 15 km, a field of 1-2 km clouds."""
-    Wp_min: float = 0.0
-    """Vapour particles generated in a cell of density 0 (eq. 3); real values give a fractional expectation."""
-    Wp_max: float = 4.0
-    """Vapour particles generated in a cell of density 1 (eq. 3)."""
-    Pvz_min_m: float = 100.0
-    """Lowest initial height (m), given to density 0 (eq. 4)."""
-    Pvz_max_m: float = 500.0
-    """Highest initial height (m), given to density 1 (eq. 4)."""
-    Tv_min_C: float = 26.0
-    """Initial temperature at Pvz_max (C, eq. 5); Tv_max - Gd (Pvz_max - Pvz_min) keeps the base flat."""
-    Tv_max_C: float = 30.0
-    """Initial temperature at Pvz_min (C, eq. 5)."""
-    Tsl_max_C: float = 25.0
-    """Environment temperature at the ground (C, eq. 9)."""
-    Ce_C_per_km: float = 6.4
-    """Environment lapse rate (C/km, eq. 9; the paper's value)."""
-    dry_lapse_C_per_km: float = 10.0
-    """Particle lapse rate while Tv >= Tdp (C/km, eq. 8; the paper's value)."""
-    moist_lapse_C_per_km: float = 6.0
-    """Particle lapse rate once Tv < Tdp (C/km, eq. 8; the paper's value)."""
-    Tdp_C: float = 21.0
-    """Dew point threshold (C): a particle with Tv < Tdp is a condensation particle."""
-    Cb_N_per_C: float = 2.8e-5
-    """Buoyancy coefficient (N per C of excess, eq. 6); sets the ascent's time scale (see the class docstring)."""
-    m_kg: float = 1.0
-    """Particle mass (kg, eq. 6-7); only Cb/m and m g matter."""
-    g_m_s2: float = 2.8e-5
-    """Effective gravity (m/s^2, eq. 6); m g / Cb = 1 C is the excess at which a particle is neutral."""
-    dt_s: float = 10.0
-    """Time step (s, eq. 7); equals the primitive's frame dt."""
-    height_spread: Literal["jitter", "paper"] = "jitter"
-    """"paper": eq. (4) literally, one height per cell, so a cell's particles move in lockstep as one sheet;
-    "jitter" (default): eq. (4) plus a uniform offset of +-Pvz_jitter_m, truncated to [Pvz_min, Pvz_max], for the
-    spread of heights of the paper's Figure 3b. Tv(t0) follows eq. (5) from the actual height either way, so the
-    base stays flat."""
-    Pvz_jitter_m: float = 100.0
-    """Half-width of the initial-height spread of the "jitter" mode (m)."""
-    wind_u_m_s: float = 0.0
-    """Constant wind along x (m/s), an art-direction extra: the paper has none (zero x, y forces)."""
-    wind_v_m_s: float = 0.0
-    """Constant wind along y (m/s)."""
+    cell_size_m: float = key(50.0, "Side of a ground cell; 300 cells then span 15 km, a field of 1-2 km clouds.",
+                             unit="m", low=1.0, high=10_000.0)
+    Wp_min: float = key(0.0, "Vapour particles generated in a cell of density 0 (eq. 3); real values give a "
+                             "fractional expectation.", unit="particles per cell", low=0.0)
+    Wp_max: float = key(4.0, "Vapour particles generated in a cell of density 1 (eq. 3).", unit="particles per cell",
+                        low=0.0, low_open=True)
+    Pvz_min_m: float = key(100.0, "Lowest initial height, given to density 0 (eq. 4).", unit="m",
+                           low=0.0, high=MAX_HEIGHT_M)
+    Pvz_max_m: float = key(500.0, "Highest initial height, given to density 1 (eq. 4).", unit="m",
+                           low=0.0, high=MAX_HEIGHT_M)
+    Tv_min_C: float = key(26.0, "Initial temperature at Pvz_max (eq. 5); Tv_max - Gd (Pvz_max - Pvz_min) keeps the "
+                                "base flat.", unit="C", low=-100.0, high=100.0)
+    Tv_max_C: float = key(30.0, "Initial temperature at Pvz_min (eq. 5).", unit="C", low=-100.0, high=100.0)
+    Tsl_max_C: float = key(25.0, "Environment temperature at the ground (eq. 9).", unit="C", low=-100.0, high=100.0)
+    Ce_C_per_km: float = key(6.4, "Environment lapse rate (eq. 9; the paper's value).", unit="C/km",
+                             low=0.0, high=100.0)
+    dry_lapse_C_per_km: float = key(10.0, "Particle lapse rate while Tv >= Tdp (eq. 8; the paper's value).",
+                                    unit="C/km", low=0.0, high=100.0)
+    moist_lapse_C_per_km: float = key(6.0, "Particle lapse rate once Tv < Tdp (eq. 8; the paper's value).",
+                                      unit="C/km", low=0.0, high=100.0)
+    Tdp_C: float = key(21.0, "Dew point threshold: a particle with Tv < Tdp is a condensation particle.", unit="C",
+                       low=-100.0, high=100.0)
+    Cb_N_per_C: float = key(2.8e-5, "Buoyancy coefficient (eq. 6); sets the ascent's time scale (see the class "
+                                    "docstring).", unit="N/C", low=0.0, low_open=True)
+    m_kg: float = key(1.0, "Particle mass (eq. 6-7); only Cb/m and m g matter.", unit="kg", low=0.0, low_open=True)
+    g_m_s2: float = key(2.8e-5, "Effective gravity (eq. 6); m g / Cb = 1 C is the excess at which a particle is "
+                                "neutral.", unit="m/s^2", low=0.0)
+    dt_s: float = key(10.0, "Time step (eq. 7); equals the primitive's frame dt.", unit="s", low=0.0, low_open=True)
+    height_spread: Literal["jitter", "paper"] = key(
+        "jitter", '"paper": eq. (4) literally, one height per cell, so a cell\'s particles move in lockstep as one '
+                  'sheet; "jitter" (default): eq. (4) plus a uniform offset of +-Pvz_jitter_m, truncated to '
+                  "[Pvz_min, Pvz_max], for the spread of heights of the paper's Figure 3b. Tv(t0) follows eq. (5) "
+                  "from the actual height either way, so the base stays flat.")
+    Pvz_jitter_m: float = key(100.0, 'Half-width of the initial-height spread of the "jitter" mode.', unit="m",
+                              low=0.0, high=MAX_HEIGHT_M)
+    wind_u_m_s: float = key(0.0, "Constant wind along x, an art-direction extra: the paper has none (zero x, y "
+                                 "forces).", unit="m/s", low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
+    wind_v_m_s: float = key(0.0, "Constant wind along y.", unit="m/s", low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
 
-    def __post_init__(self) -> None:
-        for name in _REAL_FIELDS:
-            _check(is_finite_real(getattr(self, name)), name, getattr(self, name), "a finite real number")
-        _check(self.cell_size_m > 0, "cell_size_m", self.cell_size_m, "> 0 metres")
-        _check(self.Wp_min >= 0, "Wp_min", self.Wp_min, ">= 0 particles per cell")
-        _check(self.Wp_max >= self.Wp_min, "Wp_max", self.Wp_max, f">= Wp_min = {self.Wp_min!r}")
-        _check(self.Pvz_min_m >= 0, "Pvz_min_m", self.Pvz_min_m, ">= 0 metres (above the ground)")
-        _check(self.Pvz_max_m > self.Pvz_min_m, "Pvz_max_m", self.Pvz_max_m,
-               f"> Pvz_min_m = {self.Pvz_min_m!r} (eq. 5 divides by the difference)")
-        _check(self.Tv_max_C >= self.Tv_min_C, "Tv_max_C", self.Tv_max_C, f">= Tv_min_C = {self.Tv_min_C!r}")
-        for name in ("Tv_min_C", "Tv_max_C", "Tsl_max_C", "Tdp_C"):
-            _check(getattr(self, name) > -273.15, name, getattr(self, name), "> -273.15 C")
-        for name in ("Ce_C_per_km", "dry_lapse_C_per_km", "moist_lapse_C_per_km", "g_m_s2", "Pvz_jitter_m"):
-            _check(getattr(self, name) >= 0, name, getattr(self, name), ">= 0")
-        for name in ("Cb_N_per_C", "m_kg", "dt_s"):
-            _check(getattr(self, name) > 0, name, getattr(self, name), "> 0")
-        _check(isinstance(self.height_spread, str) and self.height_spread in HEIGHT_SPREADS, "height_spread",
-               self.height_spread, f"one of {HEIGHT_SPREADS}")
+    @rule("Wp_max", "Wp_max >= Wp_min.")
+    def _wp_order(self) -> str | None:
+        return None if self.Wp_max >= self.Wp_min else f">= Wp_min = {self.Wp_min!r}"
+
+    @rule("Pvz_max_m", "Pvz_max_m > Pvz_min_m (eq. 5 divides by the difference).")
+    def _height_order(self) -> str | None:
+        return None if self.Pvz_max_m > self.Pvz_min_m else (
+            f"> Pvz_min_m = {self.Pvz_min_m!r} (eq. 5 divides by the difference)")
+
+    @rule("Tv_max_C", "Tv_max_C >= Tv_min_C.")
+    def _temperature_order(self) -> str | None:
+        return None if self.Tv_max_C >= self.Tv_min_C else f">= Tv_min_C = {self.Tv_min_C!r}"
 
     @property
     def Ce_per_m(self) -> float:
@@ -151,17 +145,6 @@ class AtmosphereParams:
     def neutral_excess_C(self) -> float:
         """Tv - Te at which eq. (6) gives zero force: m g / Cb."""
         return self.m_kg * self.g_m_s2 / self.Cb_N_per_C
-
-
-_REAL_FIELDS = (
-    "cell_size_m", "Wp_min", "Wp_max", "Pvz_min_m", "Pvz_max_m", "Tv_min_C", "Tv_max_C", "Tsl_max_C",
-    "Ce_C_per_km", "dry_lapse_C_per_km", "moist_lapse_C_per_km", "Tdp_C", "Cb_N_per_C", "m_kg", "g_m_s2", "dt_s",
-    "Pvz_jitter_m", "wind_u_m_s", "wind_v_m_s",
-)
-
-
-def _check(ok: bool, name: str, value: object, expected: str) -> None:
-    check(ok, "atmosphere", name, value, expected)
 
 
 def _check_density(density: np.ndarray) -> FloatArray:

@@ -23,56 +23,55 @@ import numpy as np
 from numba import njit, prange
 
 from cumuliform.atmosphere import VapourRecord
+from cumuliform.declare import Declared, key, rule
 from cumuliform.primitive.primitive_set import PrimitiveSet, growth_curves
-from cumuliform.validation import check
 
-COUNT_RULES = ("primitives", "literal")
+MAX_SIZE_SCALE = 100.0
+"""Largest R0: a copy over the densest cell is at most 100 times the primitive (a 100 km cloud)."""
+
+MAX_SPEED_SCALE = 1000.0
+"""Largest A0: a copy plays the primitive at most 1001 times as fast (it is then full-grown in one step)."""
+
+MAX_WINDOW_STEPS = 1_000_000
+"""Longest selection window or level delay, in steps (a scene has at most 100,000 steps)."""
 
 
 @dataclass(frozen=True)
-class MappingParams:
+class MappingParams(Declared, table="mapping"):
     """Every constant of equations (10)-(16) and the selection windows.
 
     Lists indexed by level (``selection_ratio``, ``window_steps``) give level 1 first; when a list is shorter than
     ``max_level`` its last value holds for the remaining levels.
     """
 
-    max_level: int = 4
-    """Scene limit of Lmax: the deepest recursion level (the paper uses 4 or 5)."""
-    selection_ratio: tuple[float, ...] = (0.3,)
-    """M[L] in [0, 1] for L = 1, 2, ... (eq. 13)."""
-    first_window_steps: int = 100
-    """te[1] - ts[1], in steps: how long level-1 sources are selected after the first condensation."""
-    level_delay_steps: int = 50
-    """chi: ts[L] = ts[L-1] + chi dt for L >= 2."""
-    window_steps: tuple[int, ...] = (60,)
-    """te[L] - ts[L] in steps for L = 2, 3, ... (the paper's "te = ts + 60 dt"; figure 8 uses 40..60)."""
-    size_scale: float = 1.5
-    """R0 of eq. (16): a copy above a cell of density f is scaled by R = R0 f."""
-    speed_scale: float = 2.0
-    """A0 of eq. (16): a copy above a cell of density f plays the primitive A = 1 + A0 f times as fast."""
-    count_rule: Literal["primitives", "literal"] = "primitives"
-    """How eq. (13) counts level-(L-1) cloud particles for L >= 2: "literal" uses Nc[L-1](t) as printed, which
-    multiplies counts by thousands per level; "primitives" (default) counts them in whole primitives,
-    Nc[L-1](t) / Nf(last frame), which reproduces the paper's Table 1 (docs/reproduction.md)."""
-    seed: int = 0
-    """Seed of the random source selection (eq. 15)."""
+    max_level: int = key(4, "Scene limit of Lmax: the deepest recursion level (the paper uses 4 or 5).", low=1,
+                         high=16)
+    selection_ratio: tuple[float, ...] = key((0.3,), "M[L] in [0, 1] for L = 1, 2, ... (eq. 13).", low=0.0,
+                                             high=1.0, min_items=1, noun="ratios")
+    first_window_steps: int = key(100, "te[1] - ts[1]: how long level-1 sources are selected after the first "
+                                       "condensation.", unit="steps", low=0, high=MAX_WINDOW_STEPS,
+                                  noun="a whole number of steps")
+    level_delay_steps: int = key(50, "chi: ts[L] = ts[L-1] + chi dt for L >= 2.", unit="steps", low=0,
+                                 high=MAX_WINDOW_STEPS, noun="a whole number of steps")
+    window_steps: tuple[int, ...] = key((60,), 'te[L] - ts[L] for L = 2, 3, ... (the paper\'s "te = ts + 60 dt"; '
+                                               "figure 8 uses 40..60).", unit="steps", low=0,
+                                        high=MAX_WINDOW_STEPS, min_items=1, noun="whole numbers of steps")
+    size_scale: float = key(1.5, "R0 of eq. (16): a copy above a cell of density f is scaled by R = R0 f.",
+                            low=0.0, high=MAX_SIZE_SCALE, low_open=True)
+    speed_scale: float = key(2.0, "A0 of eq. (16): a copy above a cell of density f plays the primitive "
+                                  "A = 1 + A0 f times as fast.", low=0.0, high=MAX_SPEED_SCALE)
+    count_rule: Literal["primitives", "literal"] = key(
+        "primitives", 'How eq. (13) counts level-(L-1) cloud particles for L >= 2: "literal" uses Nc[L-1](t) as '
+                      'printed, which multiplies counts by thousands per level; "primitives" (default) counts them '
+                      "in whole primitives, Nc[L-1](t) / Nf(last frame), which reproduces the paper's Table 1 "
+                      "(docs/reproduction.md).")
+    seed: int = key(0, "Seed of the random source selection (eq. 15).", low=0, inherit="seed")
 
-    def __post_init__(self) -> None:
-        _check(isinstance(self.max_level, int) and 1 <= self.max_level <= 16, "max_level", self.max_level,
-               "an integer in [1, 16]")
-        _check(len(self.selection_ratio) >= 1 and all(0.0 <= m <= 1.0 for m in self.selection_ratio),
-               "selection_ratio", self.selection_ratio, "one or more ratios in [0, 1]")
-        _check(len(self.window_steps) >= 1 and all(isinstance(w, int) and w >= 0 for w in self.window_steps),
-               "window_steps", self.window_steps, "one or more whole numbers of steps >= 0")
-        for name in ("first_window_steps", "level_delay_steps"):
-            value = getattr(self, name)
-            _check(isinstance(value, int) and value >= 0, name, value, "a whole number of steps >= 0")
-        for name in ("size_scale", "speed_scale"):
-            value = getattr(self, name)
-            _check(math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
-        _check(self.count_rule in COUNT_RULES, "count_rule", self.count_rule, f"one of {COUNT_RULES}")
-        _check(isinstance(self.seed, int) and self.seed >= 0, "seed", self.seed, "an integer >= 0")
+    @rule("selection_ratio", "M[1] > 0: level 1 is mapped onto condensation particles, every other level onto "
+                             "copies, so with M[1] = 0 there are no clouds.")
+    def _level_one_selects(self) -> str | None:
+        return None if self.selection_ratio[0] > 0 else (
+            "M[1] > 0 (with M[1] = 0 no level-1 copy is mapped, so there are no clouds at all)")
 
     def ratio(self, level: int) -> float:
         """M[level]."""
@@ -83,10 +82,6 @@ class MappingParams:
         if level == 1:
             return self.first_window_steps
         return self.window_steps[min(level - 1, len(self.window_steps)) - 1]
-
-
-def _check(ok: bool, name: str, value: object, expected: str) -> None:
-    check(ok, "mapping", name, value, expected)
 
 
 class MappingError(ValueError):

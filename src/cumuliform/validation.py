@@ -11,7 +11,9 @@ Rules, the same everywhere:
 
 Every failure is a ``ValueError``. Two wordings, by what is checked:
 
-* fields of a parameter set (``check``): ``"{kind} parameter {name} = {value!r} is invalid: expected {expected}"``;
+* fields of a parameter set (``check``, and every declared table, see ``cumuliform.declare``): a
+  ``ParameterError`` carrying ``table``, ``key``, ``value`` and ``expected``, worded
+  ``"{table} parameter {key} = {value!r} is invalid: expected {expected}"``;
 * function arguments (``as_int``, ``as_real``, ``as_seed``): ``"{name} must be {expected}, got {value!r}"``,
   where the value is shown as converted (``operator.index``, ``float``) once it is known to be a number.
 """
@@ -25,16 +27,32 @@ from typing import Literal, overload
 
 import numpy as np
 
-__all__ = ["check", "is_finite_real", "as_int", "as_real", "as_seed"]
+__all__ = ["ParameterError", "check", "is_finite_real", "as_index", "as_float", "as_int", "as_real", "as_seed"]
+
+
+class ParameterError(ValueError):
+    """A bad value of one key of a parameter table, as data: callers (the scene reader) format it themselves.
+
+    ``others``: further problems found in the same check, first to last (a table reports every bad key at once).
+    """
+
+    def __init__(self, table: str, key: str, value: object, expected: str,
+                 others: tuple[ParameterError, ...] = ()) -> None:
+        self.table = table
+        self.key = key
+        self.value = value
+        self.expected = expected
+        self.others = others
+        super().__init__(f"{table} parameter {key} = {value!r} is invalid: expected {expected}")
 
 
 def check(ok: bool, kind: str, name: str, value: object, expected: str) -> None:
-    """Raise ValueError ``"{kind} parameter {name} = {value!r} is invalid: expected {expected}"`` unless ``ok``."""
+    """Raise ``ParameterError(kind, name, value, expected)`` unless ``ok``."""
     if not ok:
-        raise ValueError(f"{kind} parameter {name} = {value!r} is invalid: expected {expected}")
+        raise ParameterError(kind, name, value, expected)
 
 
-def _as_index(value: object) -> int | None:
+def as_index(value: object) -> int | None:
     """``operator.index(value)``, or None for a bool or anything that is not an int."""
     if isinstance(value, (bool, np.bool_)):
         return None
@@ -44,7 +62,7 @@ def _as_index(value: object) -> int | None:
         return None
 
 
-def _as_float(value: object) -> float | None:
+def as_float(value: object) -> float | None:
     """``float(value)`` for a real number that is not a bool (+-inf for an int beyond float range), else None."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         return None
@@ -56,7 +74,7 @@ def _as_float(value: object) -> float | None:
 
 def is_finite_real(value: object) -> bool:
     """Whether ``value`` is a real number (not a bool) with a finite float value."""
-    number = _as_float(value)
+    number = as_float(value)
     return number is not None and math.isfinite(number)
 
 
@@ -66,7 +84,7 @@ def as_int(name: str, value: object, low: int | None = None, high: int | None = 
     Messages: ``"{name} must be an int, got {value!r}"``, then ``"{name} must be an int >= {low}"`` (or
     ``<= {high}``, or ``in [{low}, {high}]``) ``", got {operator.index(value)!r}"``.
     """
-    number = _as_index(value)
+    number = as_index(value)
     if number is None:
         raise ValueError(f"{name} must be an int, got {value!r}")
     if (low is not None and number < low) or (high is not None and number > high):
@@ -86,7 +104,7 @@ def as_real(name: str, value: object, low: float, high: float) -> float:
     Messages: ``"{name} must be a real number, got {value!r}"`` for a non-number or a bool, and
     ``"{name} must be a finite number in [{low}, {high}], got {float(value)!r}"`` otherwise.
     """
-    number = _as_float(value)
+    number = as_float(value)
     if number is None:
         raise ValueError(f"{name} must be a real number, got {value!r}")
     if not (math.isfinite(number) and low <= number <= high):
@@ -108,7 +126,7 @@ def as_seed(value: object, allow_sequence: bool = False) -> int | np.random.Seed
     ``"seed must be a non-negative int[ or a numpy SeedSequence], got ..."`` (a negative int shown converted)."""
     if allow_sequence and isinstance(value, np.random.SeedSequence):
         return value
-    number = _as_index(value)
+    number = as_index(value)
     if number is None or number < 0:
         expected = "a non-negative int or a numpy SeedSequence" if allow_sequence else "a non-negative int"
         shown = value if number is None else number

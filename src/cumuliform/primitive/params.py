@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from cumuliform.declare import Declared, key, rule
 from cumuliform.validation import check
 
 
@@ -33,13 +34,28 @@ class Sounding:
         return np.asarray(self.heights_m, np.float64), np.asarray(self.temperatures_K, np.float64)
 
 
-@dataclass(frozen=True)
-class PrimitiveParams:
-    """Everything that determines a primitive set; two equal parameter sets give identical arrays."""
+MAX_PARTICLES = 2**20
+"""Most fluid particles of a primitive (64 times the paper's 16,401)."""
 
-    particles: int = 16_401
-    frames: int = 154
-    seed: int = 1
+MAX_PARTICLE_FRAMES = 2**30
+"""Most particles x frames of a primitive: 20 bytes a particle a frame make 20 GiB of frames, and the simulation
+(3.4 microseconds a particle a frame for the default, benchmarks/RESULTS.md) would take an hour."""
+
+
+@dataclass(frozen=True)
+class PrimitiveParams(Declared, table="primitive"):
+    """The 3D cloud primitive set (SPEC section 1), simulated once and cached: scenes that agree on these keys share
+    it. A scene sets only particles, frames and seed; the physical constants stay at their defaults.
+
+    Everything here determines a primitive set: two equal parameter sets give identical arrays.
+    """
+
+    particles: int = key(16_401, "Fluid particles at the primitive's last frame (paper, Table 1 figure 2: 16,401).",
+                         unit="particles", low=1, high=MAX_PARTICLES)
+    frames: int = key(154, "Frames of the primitive's animation, one per dt (paper, Table 1 figure 2: 154 steps).",
+                      unit="frames", low=2, high=10_000)
+    seed: int = key(1, "Seed of the primitive simulation; the default lets every scene share one cached primitive "
+                       "set.", low=0)
     frame_dt_s: float = 10.0
     spacing_m: float = 50.0
     # The source: a disk on the ground that emits warm moist air in layers, one particle spacing apart.
@@ -63,9 +79,16 @@ class PrimitiveParams:
     max_divergence_error: float = 1e-3
     max_iterations: int = 100
 
+    @rule("particles", f"particles x frames <= {MAX_PARTICLE_FRAMES} (20 GiB of frames, an hour of simulation).")
+    def _size(self) -> str | None:
+        size = self.particles * self.frames
+        if size <= MAX_PARTICLE_FRAMES:
+            return None
+        return (f"particles x frames <= {MAX_PARTICLE_FRAMES:,} ({self.particles:,} x {self.frames:,} = {size:,}: "
+                f"{20 * size / 2**30:,.0f} GiB of frames and hours of simulation)")
+
     def __post_init__(self) -> None:
-        _check(self.particles >= 1, "particles", self.particles, "an integer >= 1")
-        _check(self.frames >= 2, "frames", self.frames, "an integer >= 2")
+        super().__post_init__()
         _check(self.frame_dt_s > 0, "frame_dt_s", self.frame_dt_s, "> 0 seconds")
         _check(self.spacing_m > 0, "spacing_m", self.spacing_m, "> 0 metres")
         _check(self.source_radius_start_m >= self.spacing_m, "source_radius_start_m", self.source_radius_start_m,

@@ -12,78 +12,94 @@ from typing import Literal
 from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun, sun_direction
 from cumuliform.render.renderer import RenderSettings
-from cumuliform.validation import check
+from cumuliform.declare import Declared, key, rule
 
-VIEW_CHOICES = ("side", "above", "below")
-SHADING_CHOICES = ("physical", "paper")
-RENDERER_CHOICES = ("builtin", "mitsuba")
 LEAD_IN_STEPS = 20
 """With start_step = -1 an animation starts this many steps before the first condensation (empty sky before)."""
 
+MAX_IMAGE_SIDE = 16384
+"""Widest and tallest image: libx264 refuses frames over 16384 pixels on a side ("invalid width x height"); an odd
+side is padded to the next even one (export/video.py), and 16383 pads to 16384."""
+
+MAX_PIXELS = 2**26
+"""Most pixels an image may have (8192 x 8192): the builtin renderer needs 136 bytes of scratch a pixel, 9 GiB."""
+
+MAX_MITSUBA_SAMPLES = 2**32
+"""Most Monte Carlo samples (spp x pixels) in one Mitsuba frame: Dr.Jit's 32-bit wavefront limit. Beyond it Mitsuba
+splits the frame into passes, and its memory use explodes (mitsuba-renderer/mitsuba3 issue 1353)."""
+
+MAX_VOXELS = 2**30
+"""Largest voxel budget: 4 GiB a float32 grid, and 8 GiB more per thread for the splat's private grids."""
+
 
 @dataclass(frozen=True)
-class RenderParams:
+class RenderParams(Declared, table="render"):
     """What `cumuliform run` renders and how."""
 
-    width: int = 960
-    """Image width in pixels."""
-    height: int = 540
-    """Image height in pixels."""
-    every_steps: int = 4
-    """Render every N-th step of the simulation."""
-    start_step: int = -1
-    """First rendered step; -1: 20 steps before the first condensation (nothing to see before it)."""
-    end_step: int = -1
-    """Last rendered step; -1: the scene's last step."""
-    view: Literal["side", "above", "below"] = "side"
-    """Camera: from the side, from above, or from the ground looking up (paper Figure 9)."""
-    shading: Literal["physical", "paper"] = "physical"
-    """"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the paper's
-    emission-absorption with primary scattering (docs/rendering.md)."""
-    renderer: Literal["builtin", "mitsuba"] = "builtin"
-    """"builtin": cumuliform's fast renderer (about a second a frame); "mitsuba": Mitsuba 3 path tracing with
-    full multiple scattering, sky and ground, for final-quality frames (minutes a frame)."""
-    mitsuba_spp: int = 64
-    """Samples per pixel of the mitsuba renderer."""
-    mitsuba_max_depth: int = 64
-    """Longest light path of the mitsuba renderer (2: single scattering)."""
-    exposure: float = 2.0
-    """Exposure multiplier before the tone map."""
-    sun_elevation_deg: float = 40.0
-    """Sun height above the horizon (degrees)."""
-    sun_azimuth_deg: float = 200.0
-    """Sun direction (degrees clockwise from +y, north; 90 = +x, east)."""
-    sun_strength: float = math.pi
-    """Sun irradiance scale (pi: a white surface facing the sun has radiance about 1)."""
-    sky_strength: float = 0.3
-    """Sky radiance scale (pale blue; 0.3 gives a bright afternoon sky at the default exposure)."""
-    ground: bool = True
-    """Draw a ground plane (z = 0) with the clouds' shadows."""
-    octaves: int = 8
-    """Octaves of the multiple-scattering approximation (1: single scattering)."""
-    max_voxels: int = 8_000_000
-    """Voxel budget of the density grid (its resolution follows from the animation's bounds)."""
-    fps: int = 24
-    """Frames per second of the video."""
+    width: int = key(960, "Image width.", unit="pixels", low=16, high=MAX_IMAGE_SIDE)
+    height: int = key(540, "Image height.", unit="pixels", low=16, high=MAX_IMAGE_SIDE)
+    every_steps: int = key(4, "Render every N-th step of the simulation.", unit="steps", low=1)
+    start_step: int = key(-1, "First rendered step; -1: 20 steps before the first condensation (nothing to see "
+                              "before it).", unit="steps", low=-1)
+    end_step: int = key(-1, "Last rendered step; -1: the scene's last step.", unit="steps", low=-1)
+    view: Literal["side", "above", "below"] = key(
+        "side", "Camera: from the side, from above, or from the ground looking up (paper Figure 9).")
+    shading: Literal["physical", "paper"] = key(
+        "physical", '"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the '
+                    "paper's emission-absorption with primary scattering (docs/rendering.md).")
+    renderer: Literal["builtin", "mitsuba"] = key(
+        "builtin", '"builtin": cumuliform\'s fast renderer (about a second a frame); "mitsuba": Mitsuba 3 path '
+                   "tracing with full multiple scattering, sky and ground, for final-quality frames (minutes a "
+                   "frame).")
+    mitsuba_spp: int = key(64, "Samples per pixel of the mitsuba renderer.", low=1,
+                           high=MAX_MITSUBA_SAMPLES // (16 * 16))
+    mitsuba_max_depth: int = key(64, "Longest light path of the mitsuba renderer (2: single scattering); after "
+                                     "1024 bounces at albedo 0.99 a path keeps 3e-5 of its light.", low=2, high=1024)
+    exposure: float = key(2.0, "Exposure multiplier before the tone map (0 would make every frame black).",
+                          low=0.0, high=1000.0, low_open=True)
+    sun_elevation_deg: float = key(40.0, "Sun height above the horizon.", unit="degrees", low=-90.0, high=90.0)
+    sun_azimuth_deg: float = key(200.0, "Sun direction, clockwise from +y (north); 90 = +x, east.",
+                                 unit="degrees", low=-360.0, high=360.0)
+    sun_strength: float = key(math.pi, "Sun irradiance scale (pi: a white surface facing the sun has radiance "
+                                       "about 1).", low=0.0, high=1000.0)
+    sky_strength: float = key(0.3, "Sky radiance scale (pale blue; 0.3 gives a bright afternoon sky at the default "
+                                   "exposure).", low=0.0, high=1000.0)
+    ground: bool = key(True, "Draw a ground plane (z = 0) with the clouds' shadows.")
+    octaves: int = key(8, "Octaves of the multiple-scattering approximation (1: single scattering; RenderSettings "
+                          "takes 1..16).", low=1, high=16)
+    max_voxels: int = key(8_000_000, "Voxel budget of the density grid (its resolution follows from the "
+                                     "animation's bounds).", unit="voxels", low=1000, high=MAX_VOXELS)
+    fps: int = key(24, "Frames per second of the video (the MP4 writer takes 1..1000; the GIF plays at most 12).",
+                   unit="frames/s", low=1, high=1000)
 
-    def __post_init__(self) -> None:
-        for name, low in (("width", 16), ("height", 16), ("every_steps", 1), ("octaves", 1), ("fps", 1),
-                          ("max_voxels", 1000), ("mitsuba_spp", 1), ("mitsuba_max_depth", 2)):
-            value = getattr(self, name)
-            check(isinstance(value, int) and value >= low, "render", name, value, f"a whole number >= {low}")
-        for name in ("start_step", "end_step"):
-            value = getattr(self, name)
-            check(isinstance(value, int) and value >= -1, "render", name, value, "a step >= 0, or -1")
-        check(self.view in VIEW_CHOICES, "render", "view", self.view, f"one of {VIEW_CHOICES}")
-        check(self.shading in SHADING_CHOICES, "render", "shading", self.shading, f"one of {SHADING_CHOICES}")
-        check(self.renderer in RENDERER_CHOICES, "render", "renderer", self.renderer, f"one of {RENDERER_CHOICES}")
-        for name in ("exposure", "sun_strength", "sky_strength"):
-            value = getattr(self, name)
-            check(math.isfinite(value) and value >= 0, "render", name, value, "a finite number >= 0")
-        check(-90 <= self.sun_elevation_deg <= 90, "render", "sun_elevation_deg", self.sun_elevation_deg,
-              "in [-90, 90] degrees")
-        check(-360 <= self.sun_azimuth_deg <= 360, "render", "sun_azimuth_deg", self.sun_azimuth_deg,
-              "in [-360, 360] degrees")
+    @rule("start_step", "start_step <= end_step when both are given.")
+    def _steps_in_order(self) -> str | None:
+        if self.start_step >= 0 and self.end_step >= 0 and self.start_step > self.end_step:
+            return f"<= end_step = {self.end_step} (or -1)"
+        return None
+
+    @rule("width", f"width x height <= {MAX_PIXELS} pixels (8192 x 8192; 136 bytes of render scratch a pixel).")
+    def _pixels(self) -> str | None:
+        pixels = self.width * self.height
+        if pixels <= MAX_PIXELS:
+            return None
+        return (f"width x height <= {MAX_PIXELS:,} pixels ({self.width} x {self.height} = {pixels:,}, about "
+                f"{136 * pixels / 2**30:,.0f} GiB of render scratch a frame)")
+
+    @rule("mitsuba_spp", f'renderer "mitsuba": mitsuba_spp x width x height <= 2^32 = {MAX_MITSUBA_SAMPLES} '
+                         "samples a frame (Dr.Jit's wavefront limit).")
+    def _mitsuba_samples(self) -> str | None:
+        samples = self.mitsuba_spp * self.width * self.height
+        if self.renderer != "mitsuba" or samples <= MAX_MITSUBA_SAMPLES:
+            return None
+        return (f"mitsuba_spp x width x height <= 2^32 samples a frame, Dr.Jit's wavefront limit "
+                f"({self.mitsuba_spp} x {self.width} x {self.height} = {samples:,})")
+
+    @rule("sun_strength", "sun_strength + sky_strength > 0: with no light every frame is black.")
+    def _some_light(self) -> str | None:
+        if self.sun_strength + self.sky_strength > 0:
+            return None
+        return "> 0 when sky_strength = 0 (with no light every frame would be black)"
 
     def steps(self, last_step: int, first_condensation_step: int) -> list[int]:
         """The simulation steps that become frames, ascending, always ending at the last one asked for."""
