@@ -249,6 +249,7 @@ def test_example_scene_of_the_docs_loads(tmp_path):
     ("[paper]\ncloud_particles = -1\n", "[paper] cloud_particles = -1: expected an integer >= 0"),
     ("[renders]\nwidth = 512\n", "unknown table [renders] (did you mean [render]?)"),
     ("[render]\nwidth = 8\n", "[render] width = 8: expected an integer in [16, 16384] pixels"),
+    ("[render]\noctaves = 17\n", "[render] octaves = 17: expected an integer in [1, 16]"),
     ("[render]\nview = \"top\"\n", "[render] view = \"top\""),
     ("[render]\nsun_elevation_deg = 120\n", "[render] sun_elevation_deg = 120: expected a number in [-90, 90] degrees"),
     ("[mappings]\nmax_level = 4\n", "unknown table [mappings] (did you mean [mapping]?)"),

@@ -113,7 +113,8 @@ class AtmosphereParams(Declared, table="atmosphere"):
     Pvz_jitter_m: float = key(100.0, 'Half-width of the initial-height spread of the "jitter" mode.', unit="m",
                               low=0.0, high=MAX_HEIGHT_M)
     wind_u_m_s: float = key(0.0, "Constant wind along x, an art-direction extra: the paper has none (zero x, y "
-                                 "forces).", unit="m/s", low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
+                                 "forces; the fastest jet streams blow at 100 m/s).", unit="m/s",
+                            low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
     wind_v_m_s: float = key(0.0, "Constant wind along y.", unit="m/s", low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
 
     @rule("Wp_max", "Wp_max >= Wp_min.")

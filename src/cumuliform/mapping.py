@@ -56,7 +56,8 @@ class MappingParams(Declared, table="mapping"):
     window_steps: tuple[int, ...] = key((60,), 'te[L] - ts[L] for L = 2, 3, ... (the paper\'s "te = ts + 60 dt"; '
                                                "figure 8 uses 40..60).", unit="steps", low=0,
                                         high=MAX_WINDOW_STEPS, min_items=1, noun="whole numbers of steps")
-    size_scale: float = key(1.5, "R0 of eq. (16): a copy above a cell of density f is scaled by R = R0 f.",
+    size_scale: float = key(1.5, "R0 of eq. (16): a copy above a cell of density f is scaled by R = R0 f (0 would "
+                                 "shrink every copy to a point; 100 makes 100 km clouds).",
                             low=0.0, high=MAX_SIZE_SCALE, low_open=True)
     speed_scale: float = key(2.0, "A0 of eq. (16): a copy above a cell of density f plays the primitive "
                                   "A = 1 + A0 f times as fast.", low=0.0, high=MAX_SPEED_SCALE)

@@ -50,7 +50,8 @@ class PrimitiveParams(Declared, table="primitive"):
     Everything here determines a primitive set: two equal parameter sets give identical arrays.
     """
 
-    particles: int = key(16_401, "Fluid particles at the primitive's last frame (paper, Table 1 figure 2: 16,401).",
+    particles: int = key(16_401, "Fluid particles at the primitive's last frame (paper, Table 1 figure 2: 16,401; "
+                                 "at most 2^20, 64 times that).",
                          unit="particles", low=1, high=MAX_PARTICLES)
     frames: int = key(154, "Frames of the primitive's animation, one per dt (paper, Table 1 figure 2: 154 steps).",
                       unit="frames", low=2, high=10_000)

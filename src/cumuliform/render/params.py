@@ -36,7 +36,8 @@ MAX_VOXELS = 2**30
 class RenderParams(Declared, table="render"):
     """What `cumuliform run` renders and how."""
 
-    width: int = key(960, "Image width.", unit="pixels", low=16, high=MAX_IMAGE_SIDE)
+    width: int = key(960, "Image width (libx264 encodes at most 16384 pixels a side; an odd side is padded by "
+                          "one).", unit="pixels", low=16, high=MAX_IMAGE_SIDE)
     height: int = key(540, "Image height.", unit="pixels", low=16, high=MAX_IMAGE_SIDE)
     every_steps: int = key(4, "Render every N-th step of the simulation.", unit="steps", low=1)
     start_step: int = key(-1, "First rendered step; -1: 20 steps before the first condensation (nothing to see "
@@ -68,7 +69,8 @@ class RenderParams(Declared, table="render"):
     octaves: int = key(8, "Octaves of the multiple-scattering approximation (1: single scattering; RenderSettings "
                           "takes 1..16).", low=1, high=16)
     max_voxels: int = key(8_000_000, "Voxel budget of the density grid (its resolution follows from the "
-                                     "animation's bounds).", unit="voxels", low=1000, high=MAX_VOXELS)
+                                     "animation's bounds; at most 2^30: 4 GiB a grid, 8 GiB more a thread for the "
+                                     "splat).", unit="voxels", low=1000, high=MAX_VOXELS)
     fps: int = key(24, "Frames per second of the video (the MP4 writer takes 1..1000; the GIF plays at most 12).",
                    unit="frames/s", low=1, high=1000)
 

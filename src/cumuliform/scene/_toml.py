@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Mapping
@@ -11,9 +10,14 @@ from typing import Any
 
 import numpy as np
 
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
 
 def toml_string(text: str) -> str:
-    return json.dumps(text, ensure_ascii=True).replace("\x7f", "\\u007f")
+    """A TOML basic string: quote, backslash and control characters escaped, everything else as it is (a scene file
+    is UTF-8; JSON's surrogate pairs for characters beyond U+FFFF are not TOML)."""
+    escaped = (_ESCAPES.get(ch) or (f"\\u{ord(ch):04x}" if ch < " " or ch == "\x7f" else ch) for ch in text)
+    return '"' + "".join(escaped) + '"'
 
 
 def toml_key(key: str) -> str:

@@ -51,8 +51,9 @@ DEFAULT_RESOLUTION = (128, 128)
 """(nx, ny) of a noise map whose resolution is not given."""
 
 MIN_SIGMA = 0.02
-"""Narrowest "centre" bump: below it exp(-d^2 / 2 sigma^2) underflows to 0 at a map's corners (d^2 up to 0.5), and
-on an even-sided map at every cell, which leaves no map at all."""
+"""Narrowest "centre" bump: at 0.02 exp(-d^2 / 2 sigma^2) stays above 1e-272 on every cell (d^2 <= 0.5), so the bump
+is positive everywhere and not flat, with or without noise. Narrower bumps underflow to 0 towards the corners, and
+below about 0.018 / side on an even-sided map on every cell: no map at all, a failure of the run."""
 
 MAX_RECORD_BYTES = 2**36
 """Largest vapour record (64 GiB): 68 bytes a vapour particle plus 24 a particle a checkpoint of 16 steps."""
@@ -119,8 +120,8 @@ class MapSpec(Declared, table="map"):
     image: str | None = key(None, 'Picture for kind = "image" (PNG, JPEG, TIFF, ...), relative to the scene file\'s '
                                   "folder; its top edge is the far (max y) side. Only with kind = \"image\".",
                             nonempty=True)
-    sigma: float = key(0.2, 'Width of the "centre" bump, as a fraction of the map\'s side (below 0.02 it '
-                            "underflows to nothing).", low=MIN_SIGMA, high=1000.0)
+    sigma: float = key(0.2, 'Width of the "centre" bump, as a fraction of the map\'s side (narrower than 0.02 it '
+                            "underflows to zero towards the corners).", low=MIN_SIGMA, high=1000.0)
     noise_amplitude: float = key(0.0, 'Share of 1/f^beta noise mixed into the "centre" bump (0: exactly symmetric, '
                                       "1: noise only).", low=0.0, high=1.0)
 
@@ -208,7 +209,8 @@ class Scene(Declared, table="scene"):
     figure: int | None = key(None, "The paper's figure this scene reproduces (leave out for a scene of your own).",
                              low=1)
     steps: int = key(500, "Steps of the hybrid simulation (eq. 7), each [atmosphere] dt_s long (the paper runs "
-                          "488-612).", unit="steps", low=1, high=MAX_STEPS, noun="a whole number of steps")
+                          "488-612; 100,000 steps of 10 s are 11 days).", unit="steps", low=1, high=MAX_STEPS,
+                     noun="a whole number of steps")
     seed: int = key(0, "Master seed: seeds the vapour generation, and [map] seed and [mapping] seed when they are "
                        "not given.", low=0)
     map: MapSpec = table(MapSpec)
