@@ -192,3 +192,17 @@ def test_scene_in_code_checks_sizes_without_reading_a_file():
     with pytest.raises(ParameterError, match="no vapour particle condenses"):
         Scene(steps=100)
     assert Scene(steps=353).steps == 353
+
+
+def test_errors_pickle_whole(tmp_path):
+    """Errors cross process boundaries (Dask workers) with their fields."""
+    import pickle
+
+    error = _error(tmp_path, "[render]\noctaves = 17\n")
+    again = pickle.loads(pickle.dumps(error))
+    assert (str(again), again.table, again.key, again.value, again.expected) == (
+        str(error), "render", "octaves", 17, "an integer in [1, 16]")
+    with pytest.raises(ParameterError) as info:
+        RenderParams(octaves=17)
+    copy = pickle.loads(pickle.dumps(info.value))
+    assert (str(copy), copy.table, copy.key, copy.value) == (str(info.value), "render", "octaves", 17)

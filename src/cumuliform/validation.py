@@ -45,6 +45,9 @@ class ParameterError(ValueError):
         self.others = others
         super().__init__(f"{table} parameter {key} = {value!r} is invalid: expected {expected}")
 
+    def __reduce__(self) -> tuple:  # pickles whole (e.g. back from a Dask worker)
+        return type(self), (self.table, self.key, self.value, self.expected, self.others)
+
 
 def check(ok: bool, kind: str, name: str, value: object, expected: str) -> None:
     """Raise ``ParameterError(kind, name, value, expected)`` unless ``ok``."""

@@ -54,6 +54,14 @@ class SceneError(ValueError):
         self.problem = " ".join(str(problem).split())
         super().__init__(f"{file}: {self.problem}")
 
+    def __reduce__(self) -> tuple:  # pickles whole (e.g. back from a Dask worker)
+        return _rebuild_scene_error, (self.file, self.problem, self.table, self.key, self.value, self.expected)
+
+
+def _rebuild_scene_error(file: str, problem: str, table: str | None, key: str | None, value: Any,
+                         expected: str | None) -> SceneError:
+    return SceneError(file, problem, table=table, key=key, value=value, expected=expected)
+
 
 # --- the file's shape: pydantic models generated from the declarations -----------------------------------------
 
