@@ -16,7 +16,7 @@ from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.preview import save_growth_plot, save_strip
 from cumuliform.primitive.primitive_set import growth_curves
-from cumuliform.scene import SceneError, list_presets, load_scene, preset_text
+from cumuliform.scene import Scene, SceneError, list_presets, load_scene, preset_text
 
 
 class CommandError(Exception):
@@ -139,9 +139,18 @@ def _simulate_command(args: argparse.Namespace) -> None:
         print(f"wrote {out / 'stats.json'}, {out / 'density_map.png'}, {out / 'counts.png'}")
 
 
-def _render_overrides(args: argparse.Namespace, params):
-    """The scene's [render] table with this run's command-line options applied (validated by RenderParams)."""
+_FLAG_OF_KEY = {"width": "--resolution", "height": "--resolution", "every_steps": "--every",
+                "start_step": "--frames", "end_step": "--frames", "view": "--view", "shading": "--shading",
+                "renderer": "--renderer", "mitsuba_spp": "--spp"}
+"""The [render] keys the command line sets, by the option that sets them (for its errors)."""
+
+
+def _with_overrides(args: argparse.Namespace, scene: Scene) -> Scene:
+    """The scene with this run's command-line options applied to its [render] table, checked as a whole (steps
+    against [scene] steps, pixels, ...) like a scene file: a bad option is one line naming it, before anything runs."""
     import dataclasses
+
+    from cumuliform.validation import ParameterError
 
     changes: dict[str, object] = {}
     if args.resolution:
@@ -168,9 +177,12 @@ def _render_overrides(args: argparse.Namespace, params):
     if args.spp is not None:
         changes["mitsuba_spp"] = args.spp
     try:
-        return dataclasses.replace(params, **changes)
-    except ValueError as error:
-        raise CommandError(str(error)) from None
+        return dataclasses.replace(scene, render=dataclasses.replace(scene.render, **changes))
+    except ParameterError as error:
+        flag = _FLAG_OF_KEY.get(error.key) if error.key in changes else None
+        where = f"{flag} (render {error.key} = {error.value!r})" if flag else f"[{error.table}] {error.key} = " \
+            f"{error.value!r}"
+        raise CommandError(f"{where}: expected {error.expected}") from None
 
 
 def _run_command(args: argparse.Namespace) -> None:
@@ -184,7 +196,8 @@ def _run_command(args: argparse.Namespace) -> None:
         scene = load_scene(args.scene)
     except SceneError as error:
         raise CommandError(str(error)) from None
-    params = _render_overrides(args, scene.render)
+    scene = _with_overrides(args, scene)
+    params = scene.render
     names = [k.strip() for k in args.export.split(",") if k.strip()] if args.export else []
     if args.exr:
         names.append("exr")
