@@ -214,7 +214,7 @@ def test_sun_reddens_toward_the_horizon(atm: S.Atmosphere) -> None:
     for el in (60.0, 20.0, 5.0, 1.0):
         e = atm.view((0.0, 0.0, 10.0), sun_direction(el, 90)).sun_irradiance([0.0, 0.0, 0.0])
         assert (e >= 0).all() and e[0] > e[1] > e[2] * 0.999
-        ratios.append(e[0] / e[2])
+        ratios.append(e[0] / max(e[2], 1e-30))
     assert all(b > 1.3 * a for a, b in zip(ratios[:-1], ratios[1:-1])), ratios  # at 1 degree blue is ~0
     high = atm.view((0.0, 0.0, 10.0), sun_direction(60, 90)).sun_irradiance([0.0, 0.0, 0.0])
     assert 0.65 * math.pi < high[1] < 0.85 * math.pi  # tau(550) = 0.23 at airmass 1.15

@@ -122,11 +122,15 @@ def column_to_top(trans: np.ndarray, r: float, mu: float, atm: np.ndarray) -> tu
     x_r, x_mu = _trans_coords(r, mu, atm[A_RB], atm[A_RT])
     i, a = _cell(x_r, trans.shape[0])
     j, b = _cell(x_mu, trans.shape[1])
-    out = [0.0, 0.0, 0.0]
-    for c in range(3):
-        out[c] = ((1 - a) * ((1 - b) * trans[i, j, c] + b * trans[i, j + 1, c])
-                  + a * ((1 - b) * trans[i + 1, j, c] + b * trans[i + 1, j + 1, c]))
-    return out[0], out[1], out[2]
+    return _lerp2(trans, i, a, j, b, 0), _lerp2(trans, i, a, j, b, 1), _lerp2(trans, i, a, j, b, 2)
+
+
+@njit(cache=True, fastmath=True)
+def _lerp2(table: np.ndarray, i: int, a: float, j: int, b: float, lam: int) -> float:
+    """Bilinear interpolation of channel ``lam`` of a ``(ni, nj, C)`` table between ``[i, j]`` and
+    ``[i + 1, j + 1]`` with weights ``a``, ``b``."""
+    return ((1 - a) * ((1 - b) * table[i, j, lam] + b * table[i, j + 1, lam])
+            + a * ((1 - b) * table[i + 1, j, lam] + b * table[i + 1, j + 1, lam]))
 
 
 @njit(cache=True, fastmath=True)
@@ -226,12 +230,6 @@ def transmittance_rgb_table(trans: np.ndarray, coef: np.ndarray, w: np.ndarray) 
 
 # ----------------------------------------------------------------------------------------------------------------
 # in-scattering along a ray
-
-
-@njit(cache=True, fastmath=True)
-def _lerp2(table: np.ndarray, i: int, a: float, j: int, b: float, lam: int) -> float:
-    return ((1 - a) * ((1 - b) * table[i, j, lam] + b * table[i, j + 1, lam])
-            + a * ((1 - b) * table[i + 1, j, lam] + b * table[i + 1, j + 1, lam]))
 
 
 @njit(cache=True, fastmath=True)
@@ -686,11 +684,7 @@ def _bilinear3(table: np.ndarray, fi: float, fk: float, c0: int) -> tuple[float,
     k = min(int(fk), nk - 2)
     a = fi - i
     b = fk - k
-    r = [0.0, 0.0, 0.0]
-    for c in range(3):
-        r[c] = ((1 - a) * ((1 - b) * table[i, k, c0 + c] + b * table[i, k + 1, c0 + c])
-                + a * ((1 - b) * table[i + 1, k, c0 + c] + b * table[i + 1, k + 1, c0 + c]))
-    return r[0], r[1], r[2]
+    return (_lerp2(table, i, a, k, b, c0), _lerp2(table, i, a, k, b, c0 + 1), _lerp2(table, i, a, k, b, c0 + 2))
 
 
 @njit(cache=True, fastmath=True)
@@ -751,14 +745,14 @@ def aerial_rgb(ap: np.ndarray, geo: np.ndarray, dx: float, dy: float, dz: float,
     a = fi - i
     b = fm - m
     c = fk - k
-    r = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    for ch in range(6):
-        lo = ((1 - a) * ((1 - b) * ap[k, i, m, ch] + b * ap[k, i, m + 1, ch])
-              + a * ((1 - b) * ap[k, i + 1, m, ch] + b * ap[k, i + 1, m + 1, ch]))
-        hi = ((1 - a) * ((1 - b) * ap[k + 1, i, m, ch] + b * ap[k + 1, i, m + 1, ch])
-              + a * ((1 - b) * ap[k + 1, i + 1, m, ch] + b * ap[k + 1, i + 1, m + 1, ch]))
-        r[ch] = (1 - c) * lo + c * hi
-    return r[0], r[1], r[2], r[3], r[4], r[5]
+    lo = ap[k]
+    hi = ap[k + 1]
+    return ((1 - c) * _lerp2(lo, i, a, m, b, 0) + c * _lerp2(hi, i, a, m, b, 0),
+            (1 - c) * _lerp2(lo, i, a, m, b, 1) + c * _lerp2(hi, i, a, m, b, 1),
+            (1 - c) * _lerp2(lo, i, a, m, b, 2) + c * _lerp2(hi, i, a, m, b, 2),
+            (1 - c) * _lerp2(lo, i, a, m, b, 3) + c * _lerp2(hi, i, a, m, b, 3),
+            (1 - c) * _lerp2(lo, i, a, m, b, 4) + c * _lerp2(hi, i, a, m, b, 4),
+            (1 - c) * _lerp2(lo, i, a, m, b, 5) + c * _lerp2(hi, i, a, m, b, 5))
 
 
 @njit(cache=True, fastmath=True)

@@ -1,0 +1,108 @@
+"""Benchmark: the clear-sky model's table builds and per-frame lookups at 1280x720 (render/sky.py).
+
+Prints one JSON object (seconds, best of ``--repeat`` after a warm-up that compiles): the sun- and camera-free
+tables (``Atmosphere``), the per-view tables (``Atmosphere.view``: sky view, aerial perspective, skylight), and per
+frame: the background for every pixel, the aerial perspective for every pixel (NumPy API), the same two lookups
+per pixel inside one @njit kernel (what the ray-marcher pays), and the table-free march of every 16th pixel's ray.
+Reference in the same run: an @njit kernel that only normalises each pixel's direction and takes its asin and
+atan2 (the floor of any direction lookup). Run: python benchmarks/bench_sky.py [--threads N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from cumuliform.render import sky_kernels as K
+from cumuliform.render.lights import sun_direction
+from cumuliform.render.sky import Atmosphere, SkySettings
+
+WIDTH, HEIGHT = 1280, 720
+
+
+def best(work, repeat: int) -> float:
+    work()
+    times = []
+    for _ in range(repeat):
+        started = time.perf_counter()
+        work()
+        times.append(time.perf_counter() - started)
+    return min(times)
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _reference(directions: np.ndarray) -> float:
+    acc = np.zeros(directions.shape[0])
+    for q in prange(directions.shape[0]):
+        x, y, z = directions[q, 0], directions[q, 1], directions[q, 2]
+        n = math.sqrt(x * x + y * y + z * z)
+        acc[q] = math.asin(z / n) + math.atan2(y, x)
+    return acc.sum()
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _per_pixel(t_skyview: np.ndarray, t_ap: np.ndarray, geo: np.ndarray, directions: np.ndarray,
+               distances: np.ndarray, out: np.ndarray) -> None:
+    for q in prange(directions.shape[0]):
+        dx, dy, dz = directions[q, 0], directions[q, 1], directions[q, 2]
+        r, g, b = K.sky_rgb(t_skyview, geo, dx, dy, dz)
+        tr, tg, tb, lr, lg, lb = K.aerial_rgb(t_ap, geo, dx, dy, dz, distances[q])
+        out[q, 0] = tr * r + lr
+        out[q, 1] = tg * g + lg
+        out[q, 2] = tb * b + lb
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args()
+    if args.threads:
+        numba.set_num_threads(args.threads)
+    camera = np.array([0.0, -12_000.0, 1500.0])
+    sun = sun_direction(20.0, 200.0)
+    atm = Atmosphere(SkySettings())
+    view = atm.view(camera, sun)
+    fov = math.radians(45.0)
+    u = ((np.arange(WIDTH) + 0.5) / WIDTH * 2 - 1) * math.tan(fov / 2) * WIDTH / HEIGHT
+    v = (1 - (np.arange(HEIGHT) + 0.5) / HEIGHT * 2) * math.tan(fov / 2)
+    uu, vv = np.meshgrid(u, v)
+    d = np.stack([uu, np.ones_like(uu), vv - 0.1], axis=-1).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    dist = np.random.default_rng(0).uniform(0.0, 40_000.0, d.shape[0])
+    out = np.empty((d.shape[0], 3), dtype=np.float32)
+    t = view.tables
+    r = args.repeat
+    sub = slice(None, None, 16)
+    origins = np.broadcast_to(camera, d[sub].shape)
+    results = {
+        "threads": numba.get_num_threads(),
+        "pixels": WIDTH * HEIGHT,
+        "atmosphere_build_s": best(lambda: Atmosphere(SkySettings()), r),
+        "view_build_s": best(lambda: atm.view(camera, sun), r),
+        "skyview_table_s": best(lambda: K.skyview_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
+                                                        atm.ground_sky, atm.rgb_weights, 128, 96, 40), r),
+        "aerial_table_s": best(lambda: K.aerial_perspective_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
+                                                                  atm.rgb_weights, 32, 64, 48, 2), r),
+        "skylight_table_s": best(lambda: K.skylight_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
+                                                          atm.ground_sky, atm.rgb_weights, 16, 12, 12, 32), r),
+        "background_numpy_api_s": best(lambda: view.radiance(d), r),
+        "aerial_numpy_api_s": best(lambda: view.aerial_perspective(d, dist), r),
+        "sky_and_aerial_per_pixel_njit_s": best(lambda: _per_pixel(t.skyview, t.ap, t.geo, d, dist, out), r),
+        "reference_direction_floor_njit_s": best(lambda: _reference(d), r),
+        "rays_march_every_16th_pixel_s": best(lambda: atm.rays(origins, d[sub], dist[sub], sun), 1),
+    }
+    results["per_pixel_over_reference"] = (results["sky_and_aerial_per_pixel_njit_s"]
+                                           / results["reference_direction_floor_njit_s"])
+    print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
