@@ -282,7 +282,7 @@ class SkyTables(NamedTuple):
 class Skylight(NamedTuple):
     """Skylight at scene heights (each ``(..., 3)`` RGB): ``upper`` and ``lower`` are the mean radiance of the
     upper and lower hemisphere (the lower one sees the atmosphere below and the planet's ground, not the scene's
-    ground); ``zenith`` the radiance straight up; ``horizon`` the mean radiance of elevations 0 to 7 degrees;
+    ground); ``zenith`` the radiance straight up; ``horizon`` the mean radiance of elevations 0 to 4.8 degrees;
     ``irradiance`` the sky's irradiance on an upward-facing surface. For an isotropic phase function the
     in-scattered skylight is ``(upper + lower) / 2``."""
 
@@ -313,7 +313,7 @@ def _vectors(name: str, value: object) -> tuple[np.ndarray, tuple[int, ...]]:
 
 class Atmosphere:
     """The atmosphere of ``settings``: spectral coefficients, the transmittance and multiple-scattering tables
-    (independent of the sun and the camera: build once per settings, about 0.1 s)."""
+    (independent of the sun and the camera: build once per settings, 0.3-0.5 s on 2 busy cores)."""
 
     def __init__(self, settings: SkySettings | None = None) -> None:
         s = SkySettings() if settings is None else settings
@@ -429,7 +429,8 @@ class Atmosphere:
 
 class SkyView:
     """The sky seen from one camera position under one sun (``Atmosphere.view``): sky-view, aerial-perspective
-    and skylight tables, about 0.1 s to build on 2 cores (benchmarks/bench_sky.py)."""
+    and skylight tables, about 0.35 s to build on 2 busy cores (benchmarks/bench_sky.py). They depend on the
+    camera's altitude and the sun; a horizontal move of 10 km changes them by a 0.09 degree tilt."""
 
     def __init__(self, atmosphere: Atmosphere, camera: np.ndarray, sun: np.ndarray) -> None:
         a = atmosphere
