@@ -19,6 +19,7 @@ from cumuliform.atmosphere import (
     simulate,
 )
 from cumuliform.noise import fbm_noise
+from cumuliform.wind import WindProfile
 
 N_STEPS = 600  # every default particle condenses by step ~400
 
@@ -192,26 +193,55 @@ def test_default_cloud_base_is_flat_at_the_dew_point_altitude(default_run):
 
 
 def test_wind_moves_particles_horizontally_only(density):
-    params = AtmosphereParams(wind_u_m_s=2.0, wind_v_m_s=-1.0)
-    calm, windy = (simulate(p, density, 50, seed=8) for p in (AtmosphereParams(), params))
+    wind = WindProfile(speed_m_s=math.hypot(2.0, 1.0), direction_deg=math.degrees(math.atan2(2.0, -1.0)))
+    calm = simulate(AtmosphereParams(), density, 50, seed=8)
+    windy = simulate(AtmosphereParams(), density, 50, seed=8, wind=wind)
     shift = windy.positions(50) - calm.positions(50)
-    np.testing.assert_allclose(shift[:, :2], np.broadcast_to([1000.0, -500.0], shift[:, :2].shape), atol=1e-9)
+    np.testing.assert_allclose(shift[:, :2], np.broadcast_to([1000.0, -500.0], shift[:, :2].shape), atol=1e-6)
     np.testing.assert_array_equal(shift[:, 2], 0.0)
+
+
+def test_sheared_wind_carries_each_particle_with_the_wind_at_its_height(density):
+    """x(t) = x0 + sum over steps of u(z) dt with the height before each step; and a cloud base, once its particle
+    condensed, moves with the wind at the condensation height only."""
+    wind = WindProfile(speed_m_s=3.0, direction_deg=90.0, shear_per_km=4.0)  # along +x, 3 m/s + 4 m/s per km
+    params = AtmosphereParams()
+    steps = 420
+    record = simulate(params, density, steps, seed=8, wind=wind)
+    z, _, _ = sequential(params, record.z0, record.tv0, steps)
+    u = 3.0 + 4.0 * z[:-1] / 1000.0  # the wind at each step's starting height
+    expected_x = record.x0 + params.dt_s * u.sum(axis=0)
+    np.testing.assert_allclose(record.positions(steps)[:, 0], expected_x, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(record.positions(steps)[:, 1], record.y0, rtol=0, atol=1e-9)
+    condensed = np.flatnonzero(record.condensed_step >= 0)
+    base = record.cloud_base_positions(steps, condensed)
+    t_c = record.condensed_step[condensed]
+    z_c = record.condensation_height[condensed]
+    x_c = record.x0[condensed] + params.dt_s * np.array([u[:t, i].sum() for t, i in zip(t_c, condensed)])
+    np.testing.assert_allclose(base[:, 0], x_c + (steps - t_c) * params.dt_s * (3.0 + 4.0 * z_c / 1000.0),
+                               rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(base[:, 2], z_c)
 
 
 # --- frame independence -------------------------------------------------------------------------------------
 
 
 def test_replayed_positions_equal_the_sequential_run_exactly(density):
-    params = AtmosphereParams(Tv_min_C=24.5, wind_u_m_s=1.5, wind_v_m_s=0.5)
+    params = AtmosphereParams(Tv_min_C=24.5)
+    wind = WindProfile(heights_m=(0.0, 800.0, 3000.0), speeds_m_s=(1.0, 4.0, 9.0), directions_deg=(60.0, 80.0, 120.0))
     n_steps = 500
-    record = simulate(params, density, n_steps, seed=9, checkpoint_every=7)
+    record = simulate(params, density, n_steps, seed=9, checkpoint_every=7, wind=wind)
     z, uz, tv = sequential(params, record.z0, record.tv0, n_steps)
+    drift = np.concatenate([np.zeros((1, record.n_particles, 2)),
+                            np.cumsum(params.dt_s * wind.velocity(z[:-1]), axis=0)])  # the steps' wind, summed
     rng = np.random.default_rng(0)
     steps = np.concatenate([[0, n_steps, record.first_condensation_step], rng.integers(0, n_steps + 1, 12)])
     for t in rng.permutation(steps):
         t = int(t)
-        expected = np.stack([record.x0 + 1.5 * (t * 10.0), record.y0 + 0.5 * (t * 10.0), z[t]], axis=1)
+        expected = np.stack([record.x0 + drift[t, :, 0], record.y0 + drift[t, :, 1], z[t]], axis=1)
+        np.testing.assert_allclose(record.positions(t), expected, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(record.positions(t)[:, 2], z[t])
+        expected = record.positions(t)  # from here on: bit for bit, in any order and subset
         subset = rng.choice(record.n_particles, size=100, replace=False)
         np.testing.assert_array_equal(record.positions(t, subset), expected[subset])
         state = record.state(t)
@@ -224,11 +254,11 @@ def test_replayed_positions_equal_the_sequential_run_exactly(density):
         np.testing.assert_array_equal(record.condensation_positions(t), expected[ids])
 
 
-def test_checkpoint_memory_is_24_bytes_per_condensation_particle_per_checkpoint(density):
+def test_checkpoint_memory_is_40_bytes_per_condensation_particle_per_checkpoint(density):
     record = simulate(AtmosphereParams(), density, 450, seed=1, checkpoint_every=16)
     block_ends = [min(k * 16 + 15, 450) for k in range(len(record.checkpoints))]
     assert len(record.checkpoints) == 450 // 16 + 1
-    assert record.checkpoint_nbytes == 24 * sum(int(record.n_condensed[e]) for e in block_ends)
+    assert record.checkpoint_nbytes == 40 * sum(int(record.n_condensed[e]) for e in block_ends)
 
 
 def test_record_arrays_are_read_only(default_run):
@@ -271,7 +301,6 @@ def test_deterministic_for_a_seed_and_different_across_seeds(density):
         ("dt_s", math.inf),
         ("height_spread", "gauss"),
         ("Pvz_jitter_m", -1.0),
-        ("wind_u_m_s", math.inf),
         ("Tsl_max_C", True),
     ],
 )

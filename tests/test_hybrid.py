@@ -68,3 +68,55 @@ def test_clouds_stand_on_the_condensation_level_and_deeper_levels_build_them(sim
         assert report["level1_base_std_m"] <= 30.0, report
         assert report["worst_share_of_water_100m_below_family_base"] <= 0.005, report
         assert report["particles_below_ground"] == 0, report
+
+
+def test_a_sheared_wind_makes_clouds_lean_by_shear_times_rise_time(default_primitive_set):
+    """Each particle of a copy drifts ahead of its base by shear x the time integral of its height above the base
+    (a parcel rising steadily to h over a time T leans by shear h T / 2); bases drift with the wind at their height."""
+    import dataclasses
+    from pathlib import Path
+
+    from cumuliform.primitive.primitive_set import growth_curves
+    from cumuliform.wind import WindProfile
+
+    from cumuliform.mapping import CloudMapper
+
+    scene = load_scene(str(Path(__file__).parent / "scenes" / "tiny.toml"))
+    shear = 4.0 / 1000.0  # 4 m/s per km, along +x
+    calm = HybridSimulation.build(scene, primitive=default_primitive_set)
+    # the same copies (a wind also moves the vapour to other cells, so the genealogy would differ), in the wind
+    windy = CloudMapper(calm.genealogy, dataclasses.replace(calm.record, wind=WindProfile(shear_per_km=4.0)),
+                        calm.mapper.primitive)
+    t = scene.steps
+    a, b = calm.step(t), windy.step(t)
+    np.testing.assert_array_equal(a.copies, b.copies)
+    g = calm.genealogy
+    base = growth_curves(default_primitive_set)["cloud_base_m"]
+    dt = scene.atmosphere.dt_s
+    checked = 0
+    for k, c in enumerate(a.copies):
+        if g.level[c] != 1:
+            continue
+        run = slice(a.offsets[k], a.offsets[k + 1])
+        moved = b.positions[run].astype(np.float64) - a.positions[run]
+        particle = calm.record.condensation_order[g.parent[c]]
+        z_c = calm.record.condensation_height[particle]
+        age = (t - calm.record.condensed_step[particle]) * dt  # the base drifts from the moment it condensed
+        np.testing.assert_allclose(np.median(moved[:, 1]), 0.0, atol=1e-3)  # nothing across the wind
+        # the base drifts with the wind at the condensation level, shear x z_c (no wind at the ground here) ...
+        lean = moved[:, 0] - shear * z_c * age
+        # ... and each particle leans by shear x the integral of its height above the base over its life: the
+        # copy plays the primitive A times faster and R times larger; integrated here frame by frame
+        s = g.speed[c] * (t - g.t0[c])
+        frames = int(min(np.floor(s), default_primitive_set.n_frames - 1))
+        heights = default_primitive_set.positions[: frames + 1, : len(lean), 2] - np.nan_to_num(
+            base[: frames + 1, None], nan=np.nanmin(base))
+        integral = np.nansum(heights, axis=0) * dt / g.speed[c] * g.size[c]  # held past the end: frozen
+        cloudy = a.cloud_water[run] > 1e-5
+        expected = shear * integral[cloudy]
+        assert np.abs(lean[cloudy] - expected).max() < 0.1 * np.abs(expected).max() + 20.0
+        # the cloud leans downwind with height: tops ahead of bases
+        top = a.positions[run][cloudy, 2] > np.percentile(a.positions[run][cloudy, 2], 90)
+        assert lean[cloudy][top].mean() > 100.0
+        checked += 1
+    assert checked >= 3

@@ -12,6 +12,7 @@ from PIL import Image
 from cumuliform.atmosphere import AtmosphereParams
 from cumuliform.mapping import MappingParams
 from cumuliform.primitive.params import PrimitiveParams
+from cumuliform.wind import WindProfile
 from cumuliform.scene import (
     EXAMPLE_SCENE, MapSpec, PaperReference, Scene, SceneError, list_presets, load_scene, parse_scene, preset_names,
     preset_text, reference_markdown, scene_to_toml,
@@ -312,7 +313,8 @@ def test_round_trip_everything_changed(tmp_path):
         map=MapSpec(kind="image", image="paint.png", resolution=(40, 30), beta=2.5, seed=4, sigma=0.5,
                     noise_amplitude=0.5),
         atmosphere=dataclasses.replace(AtmosphereParams(), Wp_min=0.5, Wp_max=7.25, height_spread="paper",
-                                       Cb_N_per_C=3.1e-5, wind_u_m_s=-2.0),
+                                       Cb_N_per_C=3.1e-5),
+        wind=WindProfile(heights_m=(0.0, 1500.0), speeds_m_s=(2.0, 9.5), directions_deg=(270.0, 300.0)),
         mapping=MappingParams(max_level=3, selection_ratio=(0.1, 0.45, 1.0), first_window_steps=70,
                               level_delay_steps=20, window_steps=(30, 40), size_scale=0.25, count_rule="literal",
                               seed=99),

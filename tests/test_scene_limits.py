@@ -52,8 +52,11 @@ RULE_CASES = [
     ("[scene]\nsteps = 300\n", "scene", "steps", "no vapour particle condenses before step 353"),
     ("[scene]\nsteps = 5000\n", "scene", "steps", "<= 3568"),
     ('[scene]\nsteps = 3000\n[map]\nresolution = "4096x4096"\n[atmosphere]\nWp_max = 1\n', "scene", "steps",
-     "the vapour record would take up to 72 GiB"),
+     "the vapour record would take up to 119 GiB"),
     ("[render]\nstart_step = 600\n", "render", "start_step", "<= [scene] steps = 500"),
+    ("[wind]\nheights_m = [0, 1000]\nspeeds_m_s = [1]\ndirections_deg = [0, 0]\n", "wind", "heights_m",
+     "one speed and one direction per height"),
+    ("[wind]\nspeed_m_s = 90\nshear_per_km = 10\n", "wind", "shear_per_km", "keeps the wind within 100 m/s"),
     ("[render]\nstart_step = 300\nend_step = 200\n", "render", "start_step", "<= end_step = 200"),
     ("[render]\nend_step = 501\n", "render", "end_step", "<= [scene] steps = 500"),
     ("[paper]\nframes_shown = [100, 501]\n", "paper", "frames_shown", "<= [scene] steps = 500"),
@@ -97,10 +100,10 @@ def test_every_declared_rule_has_a_case():
 
 def test_the_limits_hold_at_their_edges(tmp_path):
     edges = ('[scene]\nsteps = 3568\n[map]\nresolution = "4096x4096"\n[atmosphere]\nWp_max = 1\n'
-             "[render]\nevery_steps = 3568\n")  # vapour particles exactly 2^24, but an 85 GiB record
+             "[render]\nevery_steps = 3568\n")  # vapour particles exactly 2^24, but a 141 GiB record
     assert "vapour record" in _error(tmp_path, edges).problem
     path = tmp_path / "edge.toml"
-    path.write_text('[scene]\nsteps = 3568\n[map]\nresolution = "4096x4096"\n[atmosphere]\nWp_max = 0.5\n'
+    path.write_text('[scene]\nsteps = 3000\n[map]\nresolution = "4096x4096"\n[atmosphere]\nWp_max = 0.5\n'
                     '[render]\nwidth = 8192\nheight = 8192\nrenderer = "mitsuba"\nmitsuba_spp = 64\n'
                     "every_steps = 8\n[primitive]\nparticles = 1048576\nframes = 1024\n", encoding="utf-8")
     scene = load_scene(str(path))  # every size exactly at, or just under, its limit

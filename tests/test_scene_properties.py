@@ -21,6 +21,7 @@ from cumuliform.scene import MapSpec, PaperReference, Scene, SceneError, parse_s
 from cumuliform.scene._toml import toml_value
 from cumuliform.scene.schema import table_classes
 from cumuliform.validation import ParameterError
+from cumuliform.wind import WindProfile
 
 SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -124,15 +125,23 @@ def scenes(draw, source: Path) -> Scene:
     wp_min = draw(_unit(0, 8))
     atmosphere = AtmosphereParams(
         cell_size_m=draw(_unit(1, 10_000)), Wp_min=wp_min, Wp_max=draw(_unit(max(wp_min, 1e-3), 8)),
-        height_spread=draw(st.sampled_from(["jitter", "paper"])), Pvz_jitter_m=draw(_unit(0, 1e5)),
-        wind_u_m_s=draw(_unit(-100, 100)), wind_v_m_s=draw(_unit(-100, 100)))
+        height_spread=draw(st.sampled_from(["jitter", "paper"])), Pvz_jitter_m=draw(_unit(0, 1e5)))
+    if draw(st.booleans()):
+        speed = draw(_unit(0, 40))
+        wind = WindProfile(speed_m_s=speed, direction_deg=draw(_unit(-360, 360)),
+                           shear_per_km=draw(_unit(-speed / 15, 4)))
+    else:
+        layers = draw(st.integers(0, 4))
+        heights = sorted(set(draw(st.lists(_unit(0, 1e5), min_size=layers, max_size=layers))))
+        wind = WindProfile(heights_m=tuple(heights), speeds_m_s=tuple(draw(_unit(0, 100)) for _ in heights),
+                           directions_deg=tuple(draw(_unit(-360, 360)) for _ in heights))
     levels = draw(st.integers(1, 16))
     mapping = MappingParams(
         max_level=levels,
         selection_ratio=tuple(draw(st.lists(_unit(), min_size=1, max_size=levels).filter(lambda m: m[0] >= 0.01))),
         first_window_steps=draw(st.integers(0, 10**6)), level_delay_steps=draw(st.integers(0, 10**6)),
         window_steps=tuple(draw(st.lists(st.integers(0, 10**6), min_size=1, max_size=max(1, levels - 1)))),
-        size_scale=draw(_unit(1e-6, 100)), speed_scale=draw(_unit(0, 1000)),
+        size_scale=draw(_unit(1e-6, 100)), speed_scale=draw(_unit(0, 1000)), min_size=draw(_unit(0, 100)),
         count_rule=draw(st.sampled_from(["primitives", "literal"])), seed=draw(st.integers(0, 2**63 - 1)))
     particles = draw(st.integers(1, 2**20))
     primitive = PrimitiveParams(particles=particles, frames=draw(st.integers(2, min(10_000, 2**30 // particles))),
@@ -156,7 +165,8 @@ def scenes(draw, source: Path) -> Scene:
     try:
         return Scene(name=name, description=draw(TEXT), figure=draw(st.one_of(st.none(), st.integers(1, 2**63 - 1))),
                      steps=steps, seed=draw(st.integers(0, 2**63 - 1)), map=map_spec, atmosphere=atmosphere,
-                     mapping=mapping, primitive=primitive, render=render, paper=paper, source=source)
+                     mapping=mapping, primitive=primitive, render=render, paper=paper, wind=wind,
+                     source=source)
     except ParameterError:  # a size rule across tables (e.g. Mitsuba samples or pixels of the whole animation)
         assume(False)
         raise

@@ -30,6 +30,7 @@ from numpy.typing import NDArray
 
 from cumuliform.declare import Declared, key, rule
 from cumuliform.validation import as_int, as_seed
+from cumuliform.wind import WindProfile
 
 MAX_PARTICLES = 2**24
 """Largest number of vapour particles a generation may create (about 1 GB of forward-pass state), so a typo in
@@ -37,9 +38,6 @@ Wp_max or the map size fails fast instead of exhausting memory."""
 
 MAX_HEIGHT_M = 100_000.0
 """Highest initial height, and the ceiling a scene's vapour particles may rise to: 100 km, the edge of space."""
-
-MAX_WIND_M_S = 100.0
-"""Strongest wind accepted: the fastest jet streams blow at about 100 m/s."""
 
 FloatArray = NDArray[np.float64]
 
@@ -112,10 +110,6 @@ class AtmosphereParams(Declared, table="atmosphere"):
                   "from the actual height either way, so the base stays flat.")
     Pvz_jitter_m: float = key(100.0, 'Half-width of the initial-height spread of the "jitter" mode.', unit="m",
                               low=0.0, high=MAX_HEIGHT_M)
-    wind_u_m_s: float = key(0.0, "Constant wind along x, an art-direction extra: the paper has none (zero x, y "
-                                 "forces; the fastest jet streams blow at 100 m/s).", unit="m/s",
-                            low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
-    wind_v_m_s: float = key(0.0, "Constant wind along y.", unit="m/s", low=-MAX_WIND_M_S, high=MAX_WIND_M_S)
 
     @rule("Wp_max", "Wp_max >= Wp_min.")
     def _wp_order(self) -> str | None:
@@ -258,19 +252,23 @@ def euler_step(
     return z_next, uz_next, tv_next
 
 
-def horizontal_position(params: AtmosphereParams, x0: FloatArray, y0: FloatArray, step: int) -> FloatArray:
-    """x, y at a step: with zero horizontal force eq. (7) moves at the constant wind, x0 + u (n dt), evaluated in
-    closed form so that no rounding accumulates and checkpoints need only the vertical state."""
-    elapsed = step * params.dt_s
-    return np.stack([x0 + params.wind_u_m_s * elapsed, y0 + params.wind_v_m_s * elapsed], axis=-1)
+def advance(params: AtmosphereParams, wind: WindProfile, state: FloatArray) -> FloatArray:
+    """One step of a state (k, 5): x, y moved by the wind at the particle's height (the old height, as eq. 7 moves
+    z with the old velocity), then z, Uz, Tv by ``euler_step``. The forward pass and every replay go through here,
+    so a subset advanced on its own gets the bits of the full run (elementwise float64 arithmetic)."""
+    x, y, z, uz, tv = state.T
+    if not wind.calm:
+        drift = wind.velocity(z)
+        x = x + params.dt_s * drift[:, 0]
+        y = y + params.dt_s * drift[:, 1]
+    z, uz, tv = euler_step(params, z, uz, tv)
+    return np.stack([x, y, z, uz, tv], axis=1)
 
 
-def _replay(
-    params: AtmosphereParams, z: FloatArray, uz: FloatArray, tv: FloatArray, n: int
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _replay(params: AtmosphereParams, wind: WindProfile, state: FloatArray, n: int) -> FloatArray:
     for _ in range(n):
-        z, uz, tv = euler_step(params, z, uz, tv)
-    return z, uz, tv
+        state = advance(params, wind, state)
+    return state
 
 
 class VapourState(NamedTuple):
@@ -285,12 +283,13 @@ class VapourState(NamedTuple):
 class VapourRecord:
     """The forward pass: initial state, condensation steps, per-step counts and checkpoints; arrays read-only.
 
-    Memory: 60 bytes per vapour particle (initial state, cell, condensation step, height and rank), 8 more per
-    condensation particle (its place in the order), and 24 bytes per condensation particle per checkpoint
-    (24 / checkpoint_every bytes per step: 1.5 at the default 16, against 12 for a float32 path).
+    Memory: 76 bytes per vapour particle (initial state, cell, condensation step, place and height), 8 more per
+    condensation particle (its place in the order), and 40 bytes per condensation particle per checkpoint
+    (40 / checkpoint_every bytes per step: 2.5 at the default 16, against 12 for a float32 path).
     """
 
     params: AtmosphereParams
+    wind: WindProfile
     n_steps: int
     checkpoint_every: int
     x0: FloatArray
@@ -303,6 +302,8 @@ class VapourRecord:
     """Step at which each particle became a condensation particle, -1 if it had not by n_steps."""
     condensation_height: FloatArray
     """Pvz at the condensation step (NaN if none): the height of the cloud base this particle marks."""
+    condensation_xy: FloatArray
+    """(n, 2) x, y at the condensation step (NaN if none): where the cloud base this particle marks began."""
     condensation_order: NDArray[np.int64]
     """Particle numbers of the condensation particles sorted by (condensation step, number)."""
     condensation_rank: NDArray[np.int64]
@@ -310,8 +311,8 @@ class VapourRecord:
     n_condensed: NDArray[np.int64]
     """Nv(t): condensation particles existing at each step 0..n_steps (condensed at or before t)."""
     checkpoints: tuple[FloatArray, ...]
-    """checkpoints[k]: (z, Uz, Tv) at step k * checkpoint_every of condensation_order[:len(checkpoints[k])], the
-    particles condensed by the end of block k."""
+    """checkpoints[k]: (x, y, z, Uz, Tv) at step k * checkpoint_every of condensation_order[:len(checkpoints[k])],
+    the particles condensed by the end of block k."""
 
     @property
     def n_particles(self) -> int:
@@ -331,7 +332,8 @@ class VapourRecord:
     @property
     def nbytes(self) -> int:
         arrays = (self.x0, self.y0, self.z0, self.tv0, self.cell_ix, self.cell_iy, self.condensed_step,
-                  self.condensation_height, self.condensation_order, self.condensation_rank, self.n_condensed)
+                  self.condensation_height, self.condensation_xy, self.condensation_order, self.condensation_rank,
+                  self.n_condensed)
         return sum(a.nbytes for a in arrays) + self.checkpoint_nbytes
 
     @property
@@ -377,30 +379,31 @@ class VapourRecord:
         far = ~near
         if far.any():
             sel = ids[far]
-            z, uz[far], tv[far] = _replay(self.params, self.z0[sel], np.zeros(sel.size), self.tv0[sel], step)
-            positions[far, :2] = horizontal_position(self.params, self.x0[sel], self.y0[sel], step)
-            positions[far, 2] = z
+            start = np.stack([self.x0[sel], self.y0[sel], self.z0[sel], np.zeros(sel.size), self.tv0[sel]], axis=1)
+            end = _replay(self.params, self.wind, start, step)
+            positions[far], uz[far], tv[far] = end[:, :3], end[:, 3], end[:, 4]
         return VapourState(positions, uz, tv)
 
     def cloud_base_positions(self, step: int, particles: NDArray[np.integer]) -> FloatArray:
         """Where the cloud a condensation particle starts stands at a step: at the height where the particle
         condensed, carried only by the wind there (the particle itself keeps rising; a cloud's base stays on the
         condensation level). Particles not yet condensed: their own position."""
-        positions = self.positions(step, particles)
         ids = np.asarray(particles)
         done = (self.condensed_step[ids] >= 0) & (self.condensed_step[ids] <= step)
-        positions[done, 2] = self.condensation_height[ids[done]]
+        positions = np.empty((ids.size, 3))
+        if (~done).any():
+            positions[~done] = self.positions(step, ids[~done])
+        base = ids[done]
+        height = self.condensation_height[base]
+        elapsed = (step - self.condensed_step[base]) * self.params.dt_s
+        positions[done, :2] = self.condensation_xy[base] + elapsed[:, None] * self.wind.velocity(height)
+        positions[done, 2] = height
         return positions
 
     def _from_checkpoint(self, step: int, ranks: NDArray[np.int64]) -> VapourState:
         k = step // self.checkpoint_every
-        start = self.checkpoints[k][ranks]
-        z, uz, tv = _replay(self.params, start[:, 0], start[:, 1], start[:, 2], step - k * self.checkpoint_every)
-        ids = self.condensation_order[ranks]
-        positions = np.empty((ranks.size, 3))
-        positions[:, :2] = horizontal_position(self.params, self.x0[ids], self.y0[ids], step)
-        positions[:, 2] = z
-        return VapourState(positions, uz, tv)
+        end = _replay(self.params, self.wind, self.checkpoints[k][ranks], step - k * self.checkpoint_every)
+        return VapourState(end[:, :3], end[:, 3], end[:, 4])
 
 
 def simulate(
@@ -409,13 +412,16 @@ def simulate(
     n_steps: int,
     seed: int | np.random.SeedSequence,
     *,
+    wind: WindProfile | None = None,
     checkpoint_every: int = 16,
 ) -> VapourRecord:
     """Generate the vapour particles and run the rise for n_steps; deterministic for a seed.
 
-    Each step first marks the particles with Tv < Tdp as condensation particles (recording the step and height),
-    then, in the next iteration, moves every particle, condensed or not, by eq. (6)-(9).
+    Each step first marks the particles with Tv < Tdp as condensation particles (recording the step, height and
+    place), then, in the next iteration, moves every particle, condensed or not, by eq. (6)-(9) and the ``wind``
+    (none by default, as in the paper).
     """
+    wind = wind or WindProfile()
     n_steps = as_int("n_steps", n_steps, 0)
     every = as_int("checkpoint_every", checkpoint_every, 1)
     rng = np.random.default_rng(as_seed(seed, allow_sequence=True))
@@ -424,21 +430,23 @@ def simulate(
 
     condensed_step = np.full(count, -1, dtype=np.int32)
     height = np.full(count, np.nan)
+    place = np.full((count, 2), np.nan)
     n_condensed = np.zeros(n_steps + 1, dtype=np.int64)
     chunks: list[NDArray[np.int64]] = []
     checkpoints: list[FloatArray] = []
     snapshot: FloatArray | None = None
     total = 0
-    z, uz, tv = vapour.z.copy(), np.zeros(count), vapour.tv.copy()
+    state = np.stack([vapour.x, vapour.y, vapour.z, np.zeros(count), vapour.tv], axis=1)
     for step in range(n_steps + 1):
         if step:
-            z, uz, tv = euler_step(params, z, uz, tv)
+            state = advance(params, wind, state)
         if step % every == 0:
-            snapshot = np.stack([z, uz, tv], axis=1)
-        new = np.flatnonzero((condensed_step < 0) & (tv < params.Tdp_C))
+            snapshot = state
+        new = np.flatnonzero((condensed_step < 0) & (state[:, 4] < params.Tdp_C))
         if new.size:
             condensed_step[new] = step
-            height[new] = z[new]
+            height[new] = state[new, 2]
+            place[new] = state[new, :2]
             chunks.append(new)
             total += new.size
         n_condensed[step] = total
@@ -451,11 +459,12 @@ def simulate(
     rank = np.full(count, -1, dtype=np.int64)
     rank[order] = np.arange(order.size)
     arrays = (vapour.x, vapour.y, vapour.z, vapour.tv, vapour.cell_ix, vapour.cell_iy, condensed_step, height,
-              order, rank, n_condensed, *checkpoints)
+              place, order, rank, n_condensed, *checkpoints)
     for array in arrays:
         array.flags.writeable = False
     return VapourRecord(
         params=params,
+        wind=wind,
         n_steps=n_steps,
         checkpoint_every=every,
         x0=vapour.x,
@@ -466,6 +475,7 @@ def simulate(
         cell_iy=vapour.cell_iy,
         condensed_step=condensed_step,
         condensation_height=height,
+        condensation_xy=place,
         condensation_order=order,
         condensation_rank=rank,
         n_condensed=n_condensed,

@@ -59,7 +59,7 @@ class HybridSimulation:
         started = time.perf_counter()
         seeds = np.random.SeedSequence(scene.seed)
         record = simulate(scene.atmosphere, density, scene.steps,
-                          np.random.SeedSequence(seeds.entropy, spawn_key=(ATMOSPHERE_STREAM,)))
+                          np.random.SeedSequence(seeds.entropy, spawn_key=(ATMOSPHERE_STREAM,)), wind=scene.wind)
         timings["atmosphere"] = time.perf_counter() - started
 
         started = time.perf_counter()

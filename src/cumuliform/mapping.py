@@ -14,6 +14,7 @@ keeps moving with its source).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from cumuliform.cloudstep import CloudStep, StepBuffers
 from cumuliform.declare import Declared, key, rule
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import CLOUDY, PrimitiveSet
+from cumuliform.wind import WindProfile
 
 MAX_SIZE_SCALE = 100.0
 """Largest R0: a copy over the densest cell is at most 100 times the primitive (a 100 km cloud)."""
@@ -183,6 +185,11 @@ class PrimitiveFrames:
     temperature: np.ndarray | None = None  # (F, N) float32 K (memory-mapped), for an exported temperature grid
     spacing_m: float = PrimitiveParams().spacing_m  # the lattice the particles were emitted on
     frame_dt_s: float = PrimitiveParams().frame_dt_s
+    rise: np.ndarray | None = None
+    """(F, N) float32: each particle's height above the cloud base integrated over the frames since its birth
+    (m x frames): what a linear wind shear turns into the particle's drift ahead of the base (``lean``)."""
+    depth_m: float = 0.0
+    """Height of the last frame's cloud from base to top: the layer over which a copy's shear is taken."""
 
     @classmethod
     def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
@@ -194,8 +201,16 @@ class PrimitiveFrames:
         end = min(YOUNG_FRAMES + 1, primitive.n_frames)
         young = (np.ascontiguousarray(primitive.positions[:end, :, 2]),
                  np.ascontiguousarray(primitive.cloud_water[:end]))
-        return cls(primitive.positions, primitive.counts(), anchor, samples, young, cloudy, primitive.cloud_water,
-                   primitive.temperature, spacing, float(primitive.frame_dt_s))
+        frames = cls(primitive.positions, primitive.counts(), anchor, samples, young, cloudy, primitive.cloud_water,
+                     primitive.temperature, spacing, float(primitive.frame_dt_s))
+        last = primitive.n_frames - 1
+        above = primitive.positions[:, :, 2] - frames.anchor_at(np.arange(primitive.n_frames))[:, 2:3]
+        above = np.nan_to_num(above, nan=0.0)  # not yet born: no drift yet
+        rise = np.zeros_like(above, dtype=np.float32)
+        rise[1:] = np.cumsum(0.5 * (above[1:] + above[:-1]), axis=0)  # trapezoids, one frame wide
+        cloudy_top = primitive.frame_cloud_water(last) > CLOUDY
+        top = float(primitive.frame_positions(last)[cloudy_top, 2].max()) if cloudy_top.any() else 0.0
+        return dataclasses.replace(frames, rise=rise, depth_m=max(top - float(frames.anchor_at([last])[0, 2]), 0.0))
 
     @property
     def n_frames(self) -> int:
@@ -232,6 +247,26 @@ class PrimitiveFrames:
         p0 = self.positions[f0, particles]
         p1 = self.positions[f1, particles]
         return p0 + w[:, None] * (p1 - p0) - self.anchor_at(s)
+
+    def rise_at(self, particles: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(k,) ``rise`` of primitive particles ``particles`` at fractional frames ``s``; a copy past the last frame
+        holds it, shape and lean alike (its air is no longer simulated: a cloud that kept every parcel it ever
+        lifted would smear out downwind without end)."""
+        f0, f1, w = self.frame_of(s)
+        r0, r1 = self.rise[f0, particles], self.rise[f1, particles]
+        return r0 + w * (r1 - r0)
+
+    def lean(self, wind: WindProfile, size: np.ndarray, speed: np.ndarray, base_z: np.ndarray) -> np.ndarray:
+        """(k, 2) per copy: how far (m) a particle drifts ahead of its copy's base per unit of ``rise``. A particle
+        h above the base drifts at the wind's difference across h, shear x h, so over its life it drifts shear x
+        integral of h dt: the copy's heights are R times the primitive's and its clock A times faster (dt = frame
+        dt / A). The shear is the copy's mean between its base and its top (exact for a linear profile)."""
+        size = np.asarray(size, np.float64)
+        if wind.calm:
+            return np.zeros((size.size, 2))
+        base_z = np.asarray(base_z, np.float64)
+        shear = wind.shear(base_z, base_z + size * self.depth_m)
+        return shear * (size * self.frame_dt_s / np.asarray(speed, np.float64))[:, None]
 
     def cloudy_count_at(self, s: np.ndarray) -> np.ndarray:
         """Cloudy particles at fractional frames s (those of frame floor(s))."""
@@ -297,7 +332,11 @@ def particle_of_copy(t: int, copies: np.ndarray, particles: np.ndarray, genealog
     sources = source_positions(t, copies, genealogy, record, primitive)
     size = genealogy.size[copies].astype(np.float64)
     vertical = np.where(offset[:, 2] < 0, below_base_scale(size, sources[:, 2], primitive.anchor_at(s)[:, 2]), size)
-    return sources + offset * np.stack([size, size, vertical], axis=1)
+    placed = sources + offset * np.stack([size, size, vertical], axis=1)
+    if not record.wind.calm:
+        lean = primitive.lean(record.wind, size, genealogy.speed[copies], sources[:, 2])
+        placed[:, :2] += lean * primitive.rise_at(particles, s)[:, None]
+    return placed
 
 
 def below_base_scale(size: np.ndarray, source_z: np.ndarray, anchor_z: np.ndarray) -> np.ndarray:
@@ -434,7 +473,7 @@ _BLOCK = 48
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, below, out):
+def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, below, rise, lean, out):
     """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor_c) for i < counts[c],
     except that heights below the copy's source are scaled by below_c instead of R_c (``below_base_scale``).
 
@@ -442,7 +481,8 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, 
     over a block of 16 particles: a fixed-length inner loop without the stride-3 pattern, which the compiler
     vectorises (a plain xyz loop ran at a third of NumPy's copy speed, this one at about its speed). A copy held
     at a frame (w = 0: every copy past the primitive's end) reads one frame, not two. Copies whose clear column
-    would reach below the ground take a second pass over their heights.
+    would reach below the ground take a second pass over their heights, copies in a sheared wind one over their
+    x, y: + lean_c lerp(rise[f0_c, i], rise[f1_c, i], w_c).
     """
     for c in prange(counts.shape[0]):
         n3 = 3 * counts[c]
@@ -473,6 +513,16 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, 
             for k in range(2, n3, 3):
                 if o[k] < z0:
                     o[k] = z0 + (o[k] - z0) * squeeze
+        lx = lean[c, 0]
+        ly = lean[c, 1]
+        if lx != 0.0 or ly != 0.0:
+            ra = rise[f0[c]]
+            rb = rise[f1[c]]
+            wc = np.float32(w[c])
+            for i in range(counts[c]):
+                drift = ra[i] + wc * (rb[i] - ra[i])
+                o[3 * i] += lx * drift
+                o[3 * i + 1] += ly * drift
 
 
 @njit(cache=True, parallel=True, fastmath=True)
@@ -528,8 +578,9 @@ class CloudMapper:
         sources = source_positions(t, copies, g, self.record, self.primitive)
         anchors = self.primitive.anchor_at(s)
         below = below_base_scale(g.size[copies], sources[:, 2], anchors[:, 2]).astype(np.float32)
+        lean = self.primitive.lean(self.record.wind, g.size[copies], g.speed[copies], sources[:, 2])
         _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies], anchors, below,
-                    out)
+                    self.primitive.rise, lean.astype(np.float32), out)
         fields = {name: self._field_source(values) for name, values in
                   (("cloud_water", self.primitive.cloud_water), ("temperature", self.primitive.temperature))
                   if values is not None}

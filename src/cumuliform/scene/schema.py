@@ -40,6 +40,7 @@ from cumuliform.declare import Declared, key, keys_of, rule, table, tables_of
 from cumuliform.mapping import MappingParams
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.render.params import RenderParams
+from cumuliform.wind import WindProfile
 
 __all__ = ["DEFAULT_RESOLUTION", "MAP_KINDS", "MAX_PIXEL_FRAMES", "MAX_RECORD_BYTES", "MAX_STEPS", "MapSpec",
            "PRIMITIVE_KEYS", "PaperReference", "Scene", "TABLES", "picture_size"]
@@ -56,7 +57,7 @@ is positive everywhere and not flat, with or without noise. Narrower bumps under
 below about 0.018 / side on an even-sided map on every cell: no map at all, a failure of the run."""
 
 MAX_RECORD_BYTES = 2**36
-"""Largest vapour record (64 GiB): 68 bytes a vapour particle plus 24 a particle a checkpoint of 16 steps."""
+"""Largest vapour record (64 GiB): 84 bytes a vapour particle plus 40 a particle a checkpoint of 16 steps."""
 
 MAX_PIXEL_FRAMES = 2**36
 """Most pixels of a whole animation (frames x width x height, 6.9e10): over a day of rendering at the builtin
@@ -219,6 +220,7 @@ class Scene(Declared, table="scene"):
     primitive: PrimitiveParams = table(PrimitiveParams)
     render: RenderParams = table(RenderParams)
     paper: PaperReference = table(PaperReference)
+    wind: WindProfile = table(WindProfile)
     source: Path | None = field(default=None, compare=False, repr=False)
     """The file this scene was read from (None when built in code); relative image paths start at its folder."""
 
@@ -314,7 +316,7 @@ class Scene(Declared, table="scene"):
         return (f"<= {escape - 1} with these [atmosphere] values: by step {escape} vapour particles rise beyond "
                 f"{MAX_HEIGHT_M / 1000:g} km (the edge of space), and their clouds with them")
 
-    @rule("steps", f"The vapour record (68 bytes a particle, and 24 a condensed particle every "
+    @rule("steps", f"The vapour record (84 bytes a particle, and 40 a condensed particle every "
                    f"{_CHECKPOINT_EVERY} steps) stays under {MAX_RECORD_BYTES / 2**30:g} GiB, counting Wp_max "
                    "particles a cell.")
     def _record_fits(self) -> str | None:
@@ -377,7 +379,7 @@ class Scene(Declared, table="scene"):
         if cells is None:
             return None
         particles = math.ceil(self.atmosphere.Wp_max * cells)
-        return particles * (68 + 24 * (self.steps // _CHECKPOINT_EVERY + 1))
+        return particles * (84 + 40 * (self.steps // _CHECKPOINT_EVERY + 1))
 
     def density_map(self) -> np.ndarray:
         """The density map fNoise: float64 of shape (ny, nx), indexed map[iy, ix], values in [0, 1]."""
