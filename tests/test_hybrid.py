@@ -120,3 +120,64 @@ def test_a_sheared_wind_makes_clouds_lean_by_shear_times_rise_time(default_primi
         assert lean[cloudy][top].mean() > 100.0
         checked += 1
     assert checked >= 3
+
+
+def test_copies_with_a_lifetime_evaporate_from_the_edges_inward_then_go(default_primitive_set):
+    import dataclasses
+    from pathlib import Path
+
+    scene = load_scene(str(Path(__file__).parent / "scenes" / "tiny.toml"))
+    scene = dataclasses.replace(scene, mapping=dataclasses.replace(scene.mapping, lifetime_s=150.0,
+                                                                   lifetime_spread=0.0, dissipation_s=300.0))
+    sim = HybridSimulation.build(scene, primitive=default_primitive_set)
+    g = sim.genealogy
+    c = int(np.flatnonzero(g.level == 1)[0])
+    start = g.decay[c]
+    assert start == pytest.approx(g.t0[c] + 15.0)  # 150 s after its selection, in 10 s steps
+    end = start + 30.0
+
+    def cloud_of(t):
+        cloud = sim.step(int(t))
+        k = np.flatnonzero(cloud.copies == c)
+        if k.size == 0:
+            return None
+        run = slice(cloud.offsets[k[0]], cloud.offsets[k[0] + 1])
+        return cloud.cloud_water[run].copy(), cloud.positions[run].copy()
+
+    before = cloud_of(np.floor(start))
+    steps = np.arange(np.ceil(start), np.floor(end))
+    cloudy_counts, widths, masses = [], [], []
+    for t in steps:
+        water, positions = cloud_of(t)
+        cloudy = water > 1e-5
+        cloudy_counts.append(int(cloudy.sum()))
+        masses.append(float(water.sum()))
+        xy = positions[cloudy, :2]
+        widths.append(float(np.ptp(xy[:, 0])) if len(xy) else 0.0)
+    # it fades over the dissipation time (the young copy is still growing meanwhile), it does not pop
+    assert cloudy_counts[0] > 10 * max(cloudy_counts[-1], 1)
+    assert 0.1 * masses[0] < masses[len(masses) // 2] < 0.9 * masses[0]
+    assert max(-np.diff(masses)) < 0.3 * masses[0]
+    assert widths[-3] < 0.8 * widths[0]  # and shrinks
+    # the particles that clear first are the thinnest, at the edges, not the core: against the same copy without
+    # a lifetime (the first copy is selected before any lifetime matters)
+    undecayed = HybridSimulation.build(load_scene(str(Path(__file__).parent / "scenes" / "tiny.toml")),
+                                       primitive=default_primitive_set)
+    assert (undecayed.genealogy.t0[c], undecayed.genealogy.parent[c]) == (g.t0[c], g.parent[c])  # the same copy
+    t = int(steps[len(steps) // 3])
+    full = undecayed.step(t)
+    k = int(np.flatnonzero(full.copies == c)[0])
+    run = slice(full.offsets[k], full.offsets[k + 1])
+    water, left = full.cloud_water[run], cloud_of(t)[0]
+    cleared, kept = (water > 1e-5) & (left <= 1e-5), left > 1e-5
+    assert cleared.sum() > 0 and kept.sum() > 0
+    assert water[cleared].max() <= water[kept].min()
+    centre = full.positions[run][kept].mean(axis=0)
+    distance = np.linalg.norm(full.positions[run] - centre, axis=1)
+    assert np.median(distance[cleared]) > np.median(distance[kept])
+    assert cloud_of(np.ceil(end)) is None  # gone
+    assert sim.mapper.count(int(np.ceil(end))) == sim.step(int(np.ceil(end))).n_particles  # counts agree
+    # any step on its own: a fresh simulation evaluates one step alone to the same bytes
+    again = HybridSimulation.build(scene, primitive=default_primitive_set)
+    t = int(steps[len(steps) // 2])
+    np.testing.assert_array_equal(again.step(t).cloud_water, sim.step(t).cloud_water)

@@ -68,6 +68,14 @@ class MappingParams(Declared, table="mapping"):
     min_size: float = key(0.1, "Smallest R of a copy that is made: a selected source whose R falls below it is "
                                "counted but makes no copy (at 0.1 the default primitive's cloud is 90 m wide and "
                                "250 m deep, about one voxel of a field's grid).", low=0.0, high=MAX_SIZE_SCALE)
+    lifetime_s: float = key(0.0, "How long a copy lives before it begins to dissipate, from its selection (0: clouds "
+                                 "never decay, as in the paper). A copy's children dissipate with it at the latest.",
+                            unit="s", low=0.0, high=1e7)
+    lifetime_spread: float = key(0.3, "Each copy's lifetime varies by up to this fraction either way (seeded), so "
+                                      "a field does not dissolve all at once.", low=0.0, high=1.0)
+    dissipation_s: float = key(600.0, "How long a dissipating copy takes to evaporate: its cloud water falls by the "
+                                      "same amount everywhere, so the thin edges go first and the cloud shrinks to "
+                                      "its core before it is gone.", unit="s", low=0.0, low_open=True, high=1e7)
     count_rule: Literal["primitives", "literal"] = key(
         "primitives", 'How eq. (13) counts level-(L-1) cloud particles for L >= 2: "literal" uses Nc[L-1](t) as '
                       'printed, which multiplies counts by thousands per level; "primitives" (default) counts them '
@@ -284,6 +292,7 @@ class Genealogy:
     t0: np.ndarray  # (C,) int32: selection step
     speed: np.ndarray  # (C,) float32: A of eq. (16)
     size: np.ndarray  # (C,) float32: R of eq. (16)
+    decay: np.ndarray  # (C,) float64: the step at which the copy begins to dissipate (inf: never)
     cell: np.ndarray  # (C, 2) int32: ground cell (ix, iy) under the source at selection
     n_steps: int
     first_condensation_step: int
@@ -291,6 +300,7 @@ class Genealogy:
     cloud_counts: np.ndarray  # (n_steps + 1, levels) int64: Nc[L](t)
     copy_counts: np.ndarray  # (n_steps + 1, levels) int64: copies of level L selected by t
     skipped: np.ndarray  # (levels,) int64: sources selected whose copy would be smaller than min_size
+    dissipation_steps: float = math.inf  # steps a dissipating copy takes to evaporate
 
     @property
     def n_copies(self) -> int:
@@ -299,8 +309,15 @@ class Genealogy:
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.level, self.parent, self.parent_particle, self.t0, self.speed,
-                                      self.size, self.cell, self.max_level_reached, self.cloud_counts,
+                                      self.size, self.decay, self.cell, self.max_level_reached, self.cloud_counts,
                                       self.copy_counts, self.skipped))
+
+    def dissipated(self, t: float, copies: np.ndarray | None = None) -> np.ndarray:
+        """How far each copy has evaporated at step t: 0 alive, 1 gone."""
+        decay = self.decay if copies is None else self.decay[copies]
+        with np.errstate(invalid="ignore"):
+            done = (t - decay) / self.dissipation_steps
+        return np.clip(np.nan_to_num(done, nan=0.0, neginf=0.0), 0.0, 1.0)
 
 
 def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: VapourRecord,
@@ -350,7 +367,7 @@ def below_base_scale(size: np.ndarray, source_z: np.ndarray, anchor_z: np.ndarra
 
 
 _COLUMNS = {"level": np.int8, "parent": np.int32, "parent_particle": np.int32, "t0": np.int32,
-            "speed": np.float32, "size": np.float32}
+            "speed": np.float32, "size": np.float32, "decay": np.float64}
 
 
 class _Copies:
@@ -373,10 +390,11 @@ class _Copies:
         return self._arrays
 
     def genealogy(self, n_steps: int, first_condensation_step: int, max_level_reached: np.ndarray,
-                  cloud_counts: np.ndarray, copy_counts: np.ndarray, skipped: np.ndarray) -> Genealogy:
+                  cloud_counts: np.ndarray, copy_counts: np.ndarray, skipped: np.ndarray,
+                  dissipation_steps: float) -> Genealogy:
         return Genealogy(**self.arrays, n_steps=n_steps, first_condensation_step=first_condensation_step,
                          max_level_reached=max_level_reached, cloud_counts=cloud_counts, copy_counts=copy_counts,
-                         skipped=skipped)
+                         skipped=skipped, dissipation_steps=dissipation_steps)
 
 
 def build_genealogy(params: MappingParams, record: VapourRecord, primitive: PrimitiveFrames, density: np.ndarray,
@@ -390,6 +408,9 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
     ``seed`` overrides ``params.seed`` (a scene derives it from its master seed).
     """
     rng = np.random.default_rng(params.seed if seed is None else seed)
+    lives = np.random.default_rng(np.random.SeedSequence([params.seed, LIFETIME_STREAM]))  # its own stream
+    dt = record.params.dt_s
+    dissipation = params.dissipation_s / dt
     n_steps, levels = record.n_steps, params.max_level
     ny, nx = density.shape
     ts1 = record.first_condensation_step
@@ -402,9 +423,11 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
     lmax = 1
 
     def particles_now(t: int) -> np.ndarray:
-        """Nf(A (t - t0)) of every copy selected so far (those selected at t have their frame-0 particles)."""
+        """Nf(A (t - t0)) of every copy selected so far (those selected at t have their frame-0 particles), 0 for
+        the copies that have evaporated."""
         a = copies.arrays
-        return primitive.count_at(a["speed"] * (t - a["t0"]))
+        gone = (t - a["decay"]) >= dissipation
+        return np.where(gone, 0, primitive.count_at(a["speed"] * (t - a["t0"])))
 
     for t in range(n_steps + 1):
         counts = particles_now(t)
@@ -416,7 +439,8 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                 pool = int(record.n_condensed[t])
                 target = math.floor(params.ratio(1) * pool)
             else:
-                candidates = np.flatnonzero(copies.arrays["level"] == level - 1)
+                a = copies.arrays
+                candidates = np.flatnonzero((a["level"] == level - 1) & (a["decay"] > t))  # not dissipating
                 pool = int(counts[candidates].sum())
                 scale = pool / primitive.n_particles if params.count_rule == "primitives" else pool
                 target = math.floor(params.ratio(level) * scale)
@@ -440,16 +464,22 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                 frames = primitive.frame_of(parent_s[which])[0]
                 parent_particles = np.array([primitive.cloudy[f][rng.integers(0, primitive.cloudy[f].size)]
                                              for f in frames], np.int64)
-                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped)
+                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped, dissipation)
                 sources = particle_of_copy(t, parents, parent_particles, genealogy, record, primitive)
             ix = np.clip(np.floor(sources[:, 0] / cell_size_m).astype(np.int64), 0, nx - 1)
             iy = np.clip(np.floor(sources[:, 1] / cell_size_m).astype(np.int64), 0, ny - 1)
             f = density[iy, ix]
             size = params.size_scale * f
             made = size >= params.min_size
+            decay = np.full(int(made.sum()), np.inf)
+            if params.lifetime_s > 0:
+                spread = 1.0 + params.lifetime_spread * lives.uniform(-1.0, 1.0, decay.size)
+                decay = t + params.lifetime_s * spread / dt
+                if level > 1:  # a child dissipates with its parent at the latest
+                    decay = np.minimum(decay, copies.arrays["decay"][parents[made]])
             copies.add(level=np.full(made.sum(), level), parent=parents[made], parent_particle=parent_particles[made],
                        t0=np.full(made.sum(), t), speed=1.0 + params.speed_scale * f[made], size=size[made],
-                       cell=np.stack([ix, iy], axis=1)[made])
+                       decay=decay, cell=np.stack([ix, iy], axis=1)[made])
             selected[level] += new
             skipped[level - 1] += new - made.sum()
             counts = particles_now(t)
@@ -465,8 +495,12 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                 f"(count_rule = {params.count_rule!r}); lower selection_ratio or max_level")
         if progress is not None:
             progress(t + 1, n_steps + 1)
-    return copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped)
+    return copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped, dissipation)
 
+
+LIFETIME_STREAM = 7
+"""The random stream of the copies' lifetimes, apart from the selection's, so a lifetime leaves the selection as
+it was."""
 
 _BLOCK = 48
 """Floats per inner block of the mapping kernel (16 particles): a whole number of xyz triples and of SIMD lanes."""
@@ -526,8 +560,9 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, 
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _copy_field(field, f0, f1, w, counts, offsets, out):
-    """out[offsets[c] + i] = lerp(q[f0_c, i], q[f1_c, i], w_c): a per-particle primitive field, copy by copy."""
+def _copy_field(field, f0, f1, w, counts, offsets, sink, out):
+    """out[offsets[c] + i] = lerp(q[f0_c, i], q[f1_c, i], w_c), less sink_c where sink_c > 0 (never below 0): a
+    per-particle primitive field, copy by copy."""
     for c in prange(counts.shape[0]):
         a = field[f0[c]]
         b = field[f1[c]]
@@ -535,6 +570,9 @@ def _copy_field(field, f0, f1, w, counts, offsets, out):
         o = out[offsets[c]: offsets[c] + counts[c]]
         for i in range(counts[c]):
             o[i] = a[i] + wc * (b[i] - a[i])
+        if sink[c] > 0:
+            for i in range(counts[c]):
+                o[i] = max(o[i] - sink[c], np.float32(0.0))
 
 
 class CloudMapper:
@@ -544,6 +582,7 @@ class CloudMapper:
         self.genealogy = genealogy
         self.record = record
         self.primitive = primitive
+        self._water_peaks: np.ndarray | None = None
 
     def count(self, t: int) -> int:
         return int(self.genealogy.cloud_counts[t].sum())
@@ -562,6 +601,7 @@ class CloudMapper:
         if not 0 <= t <= g.n_steps:
             raise ValueError(f"step {t} is outside the simulation's steps 0..{g.n_steps}")
         copies = np.flatnonzero(g.t0 <= t)
+        copies = copies[g.dissipated(t, copies) < 1.0]  # evaporated copies are gone
         s = g.speed[copies] * (t - g.t0[copies])
         f0, f1, w = self.primitive.frame_of(s)
         counts = self.primitive.counts[f0]
@@ -581,20 +621,34 @@ class CloudMapper:
         lean = self.primitive.lean(self.record.wind, g.size[copies], g.speed[copies], sources[:, 2])
         _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies], anchors, below,
                     self.primitive.rise, lean.astype(np.float32), out)
-        fields = {name: self._field_source(values) for name, values in
-                  (("cloud_water", self.primitive.cloud_water), ("temperature", self.primitive.temperature))
+        fields = {name: self._field_source(values, evaporates) for name, values, evaporates in
+                  (("cloud_water", self.primitive.cloud_water, True), ("temperature", self.primitive.temperature,
+                                                                       False))
                   if values is not None}
         return CloudStep(t, self.primitive.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
                          g.level[copies], g.size[copies], g.t0[copies], self.primitive.spacing_m, fields, buffers)
 
-    def _field_source(self, values: np.ndarray):
-        """A per-particle primitive field (cloud water, temperature), interpolated in s like the positions."""
+    def _field_source(self, values: np.ndarray, evaporates: bool):
+        """A per-particle primitive field (cloud water, temperature), interpolated in s like the positions. A
+        dissipating copy's cloud water falls by the same amount everywhere, up to the frame's most at the end, so
+        its thin edges clear first and the cloud shrinks to its core."""
         def compute(step: CloudStep, out: np.ndarray | None) -> np.ndarray:
             g = self.genealogy
             s = g.speed[step.copies] * (step.step - g.t0[step.copies])
             f0, f1, w = self.primitive.frame_of(s)
             if out is None:
                 out = np.empty(step.n_particles, np.float32)
-            _copy_field(values, f0, f1, w, self.primitive.counts[f0], step.offsets, out)
+            sink = np.zeros(step.copies.size, np.float32)
+            if evaporates:
+                sink = (g.dissipated(step.step, step.copies) * self._most_water()[f0]).astype(np.float32)
+            _copy_field(values, f0, f1, w, self.primitive.counts[f0], step.offsets, sink, out)
             return out[: step.n_particles]
         return compute
+
+    def _most_water(self) -> np.ndarray:
+        """(F,) the most cloud water of each primitive frame (0 for frames without)."""
+        if self._water_peaks is None:
+            water = self.primitive.cloud_water
+            self._water_peaks = np.array([np.nanmax(water[f], initial=0.0) for f in range(water.shape[0])],
+                                         np.float32)
+        return self._water_peaks
