@@ -181,3 +181,13 @@ def test_copies_with_a_lifetime_evaporate_from_the_edges_inward_then_go(default_
     again = HybridSimulation.build(scene, primitive=default_primitive_set)
     t = int(steps[len(steps) // 2])
     np.testing.assert_array_equal(again.step(t).cloud_water, sim.step(t).cloud_water)
+
+
+def test_levels_filled_by_the_presets(simulations):
+    """docs/reproduction.md's account of how deep each preset's recursion goes (copies per level, last step)."""
+    filled = {name: int((sim.genealogy.copy_counts[-1] > 0).sum()) for name, sim in simulations.items()}
+    assert filled["fig6"] == 2 and filled["fig7a"] == 3 and filled["fig8"] == 3
+    fig8 = simulations["fig8"]
+    m = fig8.scene.mapping
+    ts4 = fig8.record.first_condensation_step + 3 * m.level_delay_steps
+    assert ts4 > fig8.steps  # level 4's window opens after the last step

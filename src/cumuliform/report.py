@@ -128,3 +128,85 @@ def base_report(sim: HybridSimulation, t: int) -> dict[str, Any]:
         "worst_share_of_water_100m_below_family_base": float(share.max(initial=0.0)),
         "particles_below_ground": int((cloud.positions[:, 2] < 0).sum()),
     }
+
+
+def field_shape(sim: HybridSimulation, t: int, voxel_m: float | None = None, max_voxels: int = 16_000_000,
+                threshold_kg_kg: float = 1e-5) -> dict[str, Any]:
+    """The cloud field of step t seen as a meteorologist would: its clouds are the connected cloudy areas of the
+    view from above (a column with any voxel over ``threshold_kg_kg``), and for each its area, perimeter, depth
+    and width. Reports the cover (share of the ground under cloud), the number and sizes of the clouds, their
+    depth / width, the anvil ratio of the deepest (width in the top quarter of its depth over width at mid-depth)
+    and the area-perimeter fractal dimension D of the outlines (P ~ A^(D/2); Lovejoy 1982 measured 1.35 for
+    real cloud and rain areas from 1 to 10^6 km^2). The grid: ``voxel_m`` metres (default: the mapped particles'
+    spacing), within ``max_voxels``."""
+    from scipy import ndimage
+
+    from cumuliform.grid import GridSpec
+    from cumuliform.volume import step_density
+
+    cloud = sim.step(t)
+    cloudy = cloud.positions[cloud.cloud_water > threshold_kg_kg]
+    result: dict[str, Any] = {"step": t, "clouds": 0, "cover": 0.0}
+    if len(cloudy) == 0:
+        return result
+    lo, hi = cloudy.min(axis=0), cloudy.max(axis=0)
+    size = voxel_m or sim.mapped_particle_spacing()
+    grid = GridSpec.from_bounds(lo, hi, voxel_size=None if max(hi - lo) / size > 1e4 else size,
+                                max_voxels=max_voxels)
+    density = step_density(cloud, grid).density
+    mask3 = density > threshold_kg_kg
+    footprint = mask3.any(axis=0)
+    labels, count = ndimage.label(footprint)
+    area_px = np.bincount(labels.ravel(), minlength=count + 1)[1:]
+    h = grid.voxel_size
+    perimeters = np.zeros(count)
+    padded = np.pad(labels, 1)
+    for axis in (0, 1):
+        a = np.moveaxis(padded, axis, 0)
+        left, right = a[:-1], a[1:]
+        boundary = left != right
+        for side in (left[boundary], right[boundary]):
+            perimeters += np.bincount(side, minlength=count + 1)[1:]
+    areas = area_px * h * h
+    perimeters *= h
+    z = grid.voxel_centres("z")
+    widths = 2.0 * np.sqrt(areas / np.pi)
+    column_label = np.broadcast_to(labels, mask3.shape)
+    levels = np.nonzero(mask3)
+    which = column_label[levels] - 1
+    zk = z[levels[0]]
+    top = np.full(count, -np.inf)
+    bottom = np.full(count, np.inf)
+    np.maximum.at(top, which, zk)
+    np.minimum.at(bottom, which, zk)
+    depths = top - bottom + h
+    big = area_px >= 10  # outlines of fewer than 10 pixels are mostly pixel noise
+    dimension = float("nan")
+    if big.sum() >= 5:
+        slope = np.polyfit(np.log(areas[big]), np.log(perimeters[big]), 1)[0]
+        dimension = 2.0 * slope
+    deepest = int(np.argmax(depths))
+    anvil = _anvil_ratio(mask3[:, labels == deepest + 1], z, bottom[deepest], top[deepest], h)
+    ground_lo, ground_hi = sim.footprint()
+    result.update({
+        "clouds": int(count), "cover": float(footprint.sum() * h * h / np.prod((ground_hi - ground_lo)[:2])),
+        "voxel_m": float(h),
+        "cloud_area_km2": {"median": float(np.median(areas) / 1e6), "max": float(areas.max() / 1e6),
+                           "quartiles": [float(q / 1e6) for q in np.percentile(areas, [25, 75])]},
+        "depth_over_width": {"median": float(np.median(depths[big] / widths[big])) if big.any() else float("nan")},
+        "deepest_cloud": {"depth_m": float(depths[deepest]), "width_m": float(widths[deepest]),
+                          "anvil_ratio": anvil},
+        "fractal_dimension": dimension, "clouds_fitted": int(big.sum()),
+    })
+    return result
+
+
+def _anvil_ratio(columns: np.ndarray, z: np.ndarray, bottom: float, top: float, h: float) -> float:
+    """Width of one cloud's top quarter over its width at mid-depth: its cloudy columns (nz, k) counted per layer,
+    widths as the diameters of discs of the same area."""
+    depth = top - bottom
+    def width(low: float, high: float) -> float:
+        rows = (z >= low) & (z <= high)
+        return 2.0 * np.sqrt(columns[rows].any(axis=0).sum() * h * h / np.pi)
+    mid = width(bottom + 0.45 * depth, bottom + 0.55 * depth)
+    return float(width(bottom + 0.75 * depth, top) / mid) if mid > 0 else float("nan")
