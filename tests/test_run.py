@@ -82,7 +82,7 @@ def test_rerun_keeps_finished_frames_and_redoes_missing_or_damaged_ones(tiny_run
     stats = json.loads((out / "stats.json").read_text())
     assert stats["render"]["rendered_now"] == stats["render"]["frames"]
     assert not list((out / "exports").glob("*.vdb"))  # the old run's exports went with it
-    assert json.loads((out / "manifest.json").read_text())["made_from"]["render"]["view"] == "above"
+    assert json.loads((out / "manifest.json").read_text())["made_from"]["scene"]["camera"]["view"] == "above"
 
 
 def test_a_single_frame_and_bad_options(tmp_path, cached_default_primitive):

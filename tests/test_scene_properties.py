@@ -16,6 +16,7 @@ from cumuliform.atmosphere import AtmosphereParams
 from cumuliform.declare import Key, keys_of
 from cumuliform.mapping import MappingParams
 from cumuliform.primitive.params import PrimitiveParams
+from cumuliform.render.camera import CameraParams
 from cumuliform.render.params import RenderParams
 from cumuliform.scene import MapSpec, PaperReference, Scene, SceneError, parse_scene, scene_to_toml
 from cumuliform.scene._toml import toml_value
@@ -111,6 +112,27 @@ def _unit(low: float = 0.0, high: float = 1.0) -> st.SearchStrategy[float]:
 
 
 @st.composite
+def cameras(draw) -> CameraParams:
+    """Named views, fixed cameras and keyframed paths."""
+    kind = draw(st.sampled_from(["named", "fixed", "path"]))
+    fov = draw(st.one_of(st.none(), _unit(1, 150)))
+    if kind == "named":
+        return CameraParams(view=draw(st.sampled_from(["side", "above", "below", "ground"])), fov_deg=fov)
+    point = st.tuples(_unit(-1e6, 1e6), _unit(-1e6, 1e6), _unit(0, 2e4))
+    if kind == "fixed":
+        position = draw(point)
+        target = draw(point.filter(lambda t: max(abs(a - b) for a, b in zip(t, position)) > 1.0))
+        return CameraParams(view="custom", fov_deg=fov, position_m=position, target_m=target)
+    keys = draw(st.integers(1, 4))
+    steps = sorted(draw(st.sets(st.integers(0, 5000), min_size=keys, max_size=keys)))
+    positions = [draw(point) for _ in steps]
+    targets = [draw(point.filter(lambda t, p=p: max(abs(a - b) for a, b in zip(t, p)) > 1.0)) for p in positions]
+    fovs = tuple(draw(_unit(1, 150)) for _ in steps) if draw(st.booleans()) else ()
+    return CameraParams(view="custom", key_steps=tuple(steps), key_positions_m=tuple(v for p in positions for v in p),
+                        key_targets_m=tuple(v for t in targets for v in t), key_fovs_deg=fovs)
+
+
+@st.composite
 def scenes(draw, source: Path) -> Scene:
     """Scenes with every key drawn from its allowed values. The atmosphere's vertical physics keeps its defaults
     (condensation at step 353, 100 km at 3569) so that the steps can be drawn to fit; everything else varies."""
@@ -152,7 +174,7 @@ def scenes(draw, source: Path) -> Scene:
     width, height = draw(st.integers(16, 2048)), draw(st.integers(16, 2048))
     render = RenderParams(
         width=width, height=height, every_steps=draw(st.integers(1, 10**6)), start_step=start, end_step=end,
-        view=draw(st.sampled_from(["side", "above", "below"])), shading=draw(st.sampled_from(["physical", "paper"])),
+        shading=draw(st.sampled_from(["physical", "paper"])),
         renderer=renderer, mitsuba_spp=draw(st.integers(1, 1024)), mitsuba_max_depth=draw(st.integers(2, 1024)),
         exposure=draw(_unit(1e-9, 1000)), sun_elevation_deg=draw(_unit(-90, 90)),
         sun_azimuth_deg=draw(_unit(-360, 360)), sun_strength=draw(_unit(0.1, 1000)),
@@ -166,7 +188,7 @@ def scenes(draw, source: Path) -> Scene:
         return Scene(name=name, description=draw(TEXT), figure=draw(st.one_of(st.none(), st.integers(1, 2**63 - 1))),
                      steps=steps, seed=draw(st.integers(0, 2**63 - 1)), map=map_spec, atmosphere=atmosphere,
                      mapping=mapping, primitive=primitive, render=render, paper=paper, wind=wind,
-                     source=source)
+                     camera=draw(cameras()), source=source)
     except ParameterError:  # a size rule across tables (e.g. Mitsuba samples or pixels of the whole animation)
         assume(False)
         raise
@@ -184,12 +206,19 @@ def test_generated_valid_scenes_round_trip_through_the_writer(picture, data):
 @SETTINGS
 @given(st.builds(RenderParams, width=st.integers(16, 4096), height=st.integers(16, 4096),
                  octaves=st.integers(1, 16), sun_elevation_deg=_unit(-90, 90), sun_azimuth_deg=_unit(-360, 360),
-                 sun_strength=_unit(0, 1000), sky_strength=_unit(0.1, 1000), ground=st.booleans(),
-                 view=st.sampled_from(["side", "above", "below"])))
+                 sun_strength=_unit(0, 1000), sky_strength=_unit(0.1, 1000), ground=st.booleans()))
 def test_a_valid_render_table_builds_the_renderers_objects(params):
     """What [render] accepts at load, the renderer's objects accept later (octaves 1..16 included)."""
     settings_ = params.settings(threads=1)
     assert settings_.octaves == params.octaves
     params.lights()
-    camera = params.camera(((0.0, 0.0, 0.0), (1000.0, 800.0, 600.0)))
-    assert (camera.width, camera.height) == (params.width, params.height)
+
+
+@settings(max_examples=60, deadline=None)
+@given(cameras())
+def test_a_valid_camera_table_builds_a_camera_at_every_step(camera_params):
+    """What [camera] accepts at load, Camera accepts at any step (keyframes, fixed, named views)."""
+    bounds = ((0.0, 0.0, 0.0), (10_000.0, 8_000.0, 6_000.0))
+    for step in (0, 17, 2500, 10_000):
+        camera = camera_params.camera(bounds, 64, 36, step)
+        assert (camera.width, camera.height) == (64, 36)

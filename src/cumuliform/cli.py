@@ -140,7 +140,7 @@ def _simulate_command(args: argparse.Namespace) -> None:
 
 
 _FLAG_OF_KEY = {"width": "--resolution", "height": "--resolution", "every_steps": "--every",
-                "start_step": "--frames", "end_step": "--frames", "view": "--view", "shading": "--shading",
+                "start_step": "--frames", "end_step": "--frames", "shading": "--shading",
                 "renderer": "--renderer", "mitsuba_spp": "--spp"}
 """The [render] keys the command line sets, by the option that sets them (for its errors)."""
 
@@ -168,8 +168,6 @@ def _with_overrides(args: argparse.Namespace, scene: Scene) -> Scene:
         except ValueError:
             raise CommandError(f"--frames {args.frames!r}: expected STEP, START:END, START: or :END") from None
         changes.update(start_step=first, end_step=last)
-    if args.view:
-        changes["view"] = args.view
     if args.shading:
         changes["shading"] = args.shading
     if args.renderer:
@@ -177,8 +175,11 @@ def _with_overrides(args: argparse.Namespace, scene: Scene) -> Scene:
     if args.spp is not None:
         changes["mitsuba_spp"] = args.spp
     try:
-        return dataclasses.replace(scene, render=dataclasses.replace(scene.render, **changes))
+        camera = dataclasses.replace(scene.camera, view=args.view) if args.view else scene.camera
+        return dataclasses.replace(scene, render=dataclasses.replace(scene.render, **changes), camera=camera)
     except ParameterError as error:
+        if error.table == "camera" and args.view:
+            raise CommandError(f"--view {args.view}: the scene's [camera] table expected {error.expected}") from None
         flag = _FLAG_OF_KEY.get(error.key) if error.key in changes else None
         where = f"{flag} (render {error.key} = {error.value!r})" if flag else f"[{error.table}] {error.key} = " \
             f"{error.value!r}"
@@ -286,7 +287,9 @@ def _scene_command(commands, name: str, handler, help_text: str, description: st
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from cumuliform.declare import keys_of
     from cumuliform.export.registry import ALWAYS, OUTPUTS, option_flags
+    from cumuliform.render.camera import CameraParams
 
     parser = argparse.ArgumentParser(prog="cumuliform", description=__doc__)
     parser.add_argument("--version", action="version", version=f"cumuliform {__version__}")
@@ -320,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--resolution", metavar="WxH", help="image size, e.g. 1280x720 (default: [render] width x height)")
     run.add_argument("--every", type=_int_at_least(1), metavar="N", help="render every N-th step")
     run.add_argument("--frames", metavar="START:END", help="steps to render: START:END, START:, :END or one STEP")
-    run.add_argument("--view", choices=("side", "above", "below"), help="camera view")
+    run.add_argument("--view", choices=keys_of(CameraParams)["view"].choices, help="camera view (the [camera] table's)")
     run.add_argument("--shading", choices=("physical", "paper"), help="shading model")
     run.add_argument("--renderer", choices=("builtin", "mitsuba"),
                      help="builtin (fast, default) or mitsuba (path traced, multiple scattering: final quality)")

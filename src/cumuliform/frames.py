@@ -25,7 +25,7 @@ from cumuliform.grid import GridSpec
 from cumuliform.hybrid import HybridSimulation
 from cumuliform.render import tonemap
 from cumuliform.render.registry import RENDERERS, Lights
-from cumuliform.render.camera import Camera
+from cumuliform.render.camera import Camera, CameraParams
 from cumuliform.render.params import RenderParams
 from cumuliform.volume import SplatWorkspace, animation_grid, sample_steps, splat_with_loss, weighted_mean
 
@@ -84,8 +84,8 @@ class FrameEvaluation:
             density = self.density()
             started = time.perf_counter()
             job = self.job
-            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, job.camera, job.lights,
-                                                              job.params, self.threads, self.cloud.step)
+            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, job.camera(self.cloud.step),
+                                                              job.lights, job.params, self.threads, self.cloud.step)
             self.timings["render"] += time.perf_counter() - started
         return self._hdr
 
@@ -103,23 +103,32 @@ class FrameJob:
     """The run's fingerprint: with the step it names each OpenVDB file (its UUID), the same in every rerun."""
     ceiling: float
     """The most cloud water a voxel may hold (``HybridSimulation.max_cloud_water``)."""
-    camera: Camera = field(init=False)
+    camera_params: CameraParams = field(default_factory=CameraParams)
     lights: Lights = field(init=False)
+    _still: Camera | None = field(default=None, init=False, repr=False)
     _buffers: StepBuffers | None = field(default=None, repr=False, compare=False)
     _workspace: SplatWorkspace | None = field(default=None, repr=False, compare=False)
     _grids: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        self.camera = self.params.camera(self.grid)
         self.lights = self.params.lights()
+        if not self.camera_params.moves:  # built once: one camera for the whole animation
+            self._still = self.camera_params.camera(self.grid, self.params.width, self.params.height)
+
+    def camera(self, step: int) -> Camera:
+        """The camera of ``step`` (the same every step unless the [camera] table has a path)."""
+        if self._still is not None:
+            return self._still
+        return self.camera_params.camera(self.grid, self.params.width, self.params.height, step)
 
     @classmethod
     def for_steps(cls, sim: HybridSimulation, steps: list[int], params: RenderParams, outputs: tuple[Output, ...],
-                  run_id: str) -> FrameJob:
+                  run_id: str, camera: CameraParams | None = None) -> FrameJob:
         """The job of an animation of ``sim`` over ``steps``: its grid, and the cloud-water ceiling of its
-        primitive."""
+        primitive; ``camera``: the scene's (default: the simulation's scene's)."""
         grid = simulation_grid(sim, steps, params.max_voxels)
-        return cls(sim, grid, params, tuple(outputs), run_id, sim.max_cloud_water())
+        return cls(sim, grid, params, tuple(outputs), run_id, sim.max_cloud_water(),
+                   camera if camera is not None else sim.scene.camera)
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)

@@ -172,7 +172,7 @@ def run_scene(scene: Scene, out: str | Path, options: RunOptions | None = None, 
         sim = simulation or HybridSimulation.build(scene, progress=progress)
         steps = params.steps(sim.steps, sim.record.first_condensation_step)
         started = time.perf_counter()
-        job = FrameJob.for_steps(sim, steps, params, options.outputs, run_id)
+        job = FrameJob.for_steps(sim, steps, params, options.outputs, run_id, scene.camera)
         grid = job.grid
         sim.timings_s["grid"] = time.perf_counter() - started
         cluster = options.cluster
@@ -239,7 +239,7 @@ def run_scene(scene: Scene, out: str | Path, options: RunOptions | None = None, 
         stats["render"] = {
             "frames": len(steps), "rendered_now": rendered, "resumed": len(steps) - rendered,
             "first_step": steps[0], "last_step": steps[-1], "every_steps": params.every_steps,
-            "resolution": [params.width, params.height], "view": params.view, "shading": params.shading,
+            "resolution": [params.width, params.height], "view": scene.camera.view, "shading": params.shading,
             "renderer": params.renderer,
             "grid_shape_zyx": list(grid.shape), "voxel_size_m": float(grid.voxel_size),
             "splat_s_per_frame": timings["splat"] / rendered if rendered else None,

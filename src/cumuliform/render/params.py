@@ -1,6 +1,7 @@
-"""The [render] table of a scene: which steps become frames, the image, the view, the shading and the lights.
+"""The [render] table of a scene: which steps become frames, the image, the shading and the lights.
 
-Plain numbers only (scene files hold them); ``camera``, ``lights`` and ``settings`` build the renderer's objects.
+Plain numbers only (scene files hold them); ``lights`` and ``settings`` build the renderer's objects. Where the
+camera is, is the [camera] table's (``cumuliform.render.camera.CameraParams``).
 """
 
 from __future__ import annotations
@@ -9,7 +10,6 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun, sun_direction
 from cumuliform.render.renderer import RenderSettings
 from cumuliform.declare import Declared, key, rule
@@ -43,8 +43,6 @@ class RenderParams(Declared, table="render"):
     start_step: int = key(-1, "First rendered step; -1: 20 steps before the first condensation (nothing to see "
                               "before it).", unit="steps", low=-1)
     end_step: int = key(-1, "Last rendered step; -1: the scene's last step.", unit="steps", low=-1)
-    view: Literal["side", "above", "below"] = key(
-        "side", "Camera: from the side, from above, or from the ground looking up (paper Figure 9).")
     shading: Literal["physical", "paper"] = key(
         "physical", '"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the '
                     "paper's emission-absorption with primary scattering (docs/rendering.md).")
@@ -115,9 +113,6 @@ class RenderParams(Declared, table="render"):
         if steps[-1] != end:
             steps.append(end)
         return steps
-
-    def camera(self, grid: object) -> Camera:
-        return Camera.view(grid, self.view, width=self.width, height=self.height)
 
     def lights(self) -> tuple[Sun, Sky, Ground | None]:
         sun = Sun(direction=sun_direction(self.sun_elevation_deg, self.sun_azimuth_deg), strength=self.sun_strength)

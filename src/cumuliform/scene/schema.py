@@ -39,6 +39,7 @@ from cumuliform.atmosphere import simulate as simulate_atmosphere
 from cumuliform.declare import Declared, key, keys_of, rule, table, tables_of
 from cumuliform.mapping import MappingParams
 from cumuliform.primitive.params import PrimitiveParams
+from cumuliform.render.camera import CameraParams
 from cumuliform.render.params import RenderParams
 from cumuliform.wind import WindProfile
 
@@ -221,6 +222,7 @@ class Scene(Declared, table="scene"):
     render: RenderParams = table(RenderParams)
     paper: PaperReference = table(PaperReference)
     wind: WindProfile = table(WindProfile)
+    camera: CameraParams = table(CameraParams)
     source: Path | None = field(default=None, compare=False, repr=False)
     """The file this scene was read from (None when built in code); relative image paths start at its folder."""
 
