@@ -86,7 +86,7 @@ def test_a_sheared_wind_makes_clouds_lean_by_shear_times_rise_time(default_primi
     calm = HybridSimulation.build(scene, primitive=default_primitive_set)
     # the same copies (a wind also moves the vapour to other cells, so the genealogy would differ), in the wind
     windy = CloudMapper(calm.genealogy, dataclasses.replace(calm.record, wind=WindProfile(shear_per_km=4.0)),
-                        calm.mapper.primitive)
+                        calm.mapper.library)
     t = scene.steps
     a, b = calm.step(t), windy.step(t)
     np.testing.assert_array_equal(a.copies, b.copies)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from cumuliform.atmosphere import AtmosphereParams, simulate
-from cumuliform.mapping import (CloudMapper, MappingError, MappingParams, PrimitiveFrames, build_genealogy,
-                                cloud_base_per_frame, source_positions)
+from cumuliform.mapping import (CloudMapper, MappingError, MappingParams, PrimitiveFrames, PrimitiveLibrary,
+                                build_genealogy, cloud_base_per_frame, particle_of_copy, source_positions)
 from cumuliform.noise import fbm_noise
 from cumuliform.primitive.primitive_set import PrimitiveSet
 
@@ -287,3 +287,28 @@ def test_cloud_water_follows_the_primitive_particle(world):
     expected = frames.cloud_water[f0, :n] * (1 - w) + frames.cloud_water[f1, :n] * w
     np.testing.assert_allclose(water[frame.offsets[k]:frame.offsets[k + 1]], expected, rtol=1e-5, atol=1e-9)
     assert water.shape == (len(frame.positions),) and np.all(water >= 0)
+
+
+def test_copies_play_the_species_their_map_value_picks(world):
+    """Several primitives: a copy over a cell of density f plays the first species whose threshold exceeds f; each
+    species' copies are mapped from its own primitive, into one step."""
+    density, atmosphere, record, frames, params, _ = world
+    tall = PrimitiveFrames.from_primitive(_primitive(frames=16, particles=90, seed=7))
+    mixed = MappingParams(**{**params.__dict__, "species": ("figure2", "congestus"), "species_thresholds": (0.5,)})
+    g = build_genealogy(mixed, record, (frames, tall), density, atmosphere.cell_size_m)
+    f = density[g.cell[:, 1], g.cell[:, 0]]
+    np.testing.assert_array_equal(g.species, (f >= 0.5).astype(np.int8))
+    assert set(np.unique(g.species)) == {0, 1}
+    mapper = CloudMapper(g, record, PrimitiveLibrary((frames, tall)))
+    t = STEPS
+    cloud = mapper.step(t)
+    for k, c in enumerate(cloud.copies[:40]):
+        primitive = (frames, tall)[g.species[c]]
+        s = min(float(g.speed[c]) * (t - g.t0[c]), primitive.n_frames - 1)
+        assert np.diff(cloud.offsets)[k] == primitive.count_at(np.array([s]))[0]
+        run = slice(cloud.offsets[k], cloud.offsets[k + 1])
+        expected = particle_of_copy(t, np.array([c] * (run.stop - run.start)), np.arange(run.stop - run.start), g,
+                                    record, mapper.library)
+        np.testing.assert_allclose(cloud.positions[run], expected, atol=3e-3)
+    with pytest.raises(ValueError, match="2 species need as many primitives"):
+        build_genealogy(mixed, record, frames, density, atmosphere.cell_size_m)

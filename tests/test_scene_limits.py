@@ -58,6 +58,7 @@ RULE_CASES = [
      "one speed and one direction per height"),
     ("[wind]\nspeed_m_s = 90\nshear_per_km = 10\n", "wind", "shear_per_km", "keeps the wind within 100 m/s"),
     ('[camera]\nview = "custom"\nposition_m = [0, 0, 2]\n', "camera", "view", "3 numbers each"),
+    ('[mapping]\nspecies = ["figure2", "congestus"]\n', "mapping", "species_thresholds", "1 map value for 2 species"),
     ('[camera]\nview = "custom"\nkey_steps = [10, 5]\n', "camera", "key_steps", "ascending steps"),
     ("[render]\nstart_step = 300\nend_step = 200\n", "render", "start_step", "<= end_step = 200"),
     ("[render]\nend_step = 501\n", "render", "end_step", "<= [scene] steps = 500"),

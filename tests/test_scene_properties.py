@@ -64,6 +64,8 @@ def _bad_values(k: Key) -> st.SearchStrategy:
         "choice": st.one_of(INT64, TEXT.filter(lambda s: s not in k.choices)),
         "ints": st.one_of(TEXT, st.lists(TEXT, min_size=1, max_size=3)),
         "floats": st.one_of(TEXT, st.lists(TEXT, min_size=1, max_size=3)),
+        "choices": st.one_of(INT64, st.lists(TEXT.filter(lambda s: s not in k.choices), min_size=1, max_size=3),
+                             st.just([])),
         "pair": st.one_of(st.just("12by30"), st.lists(st.integers(8, 100), min_size=3, max_size=3), st.booleans()),
     }[kind]
     options = [wrong_type]

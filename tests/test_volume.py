@@ -286,7 +286,7 @@ def test_step_weights_are_water_times_r_cubed_times_the_spacing_cubed(fig6):
     sim = fig6
     cloud = sim.step(sim.steps)
     radius = np.repeat(sim.genealogy.size[cloud.copies].astype(np.float64), np.diff(cloud.offsets))
-    spacing = sim.primitive.params["spacing_m"]
+    spacing = sim.primitives[0].params["spacing_m"]
     np.testing.assert_allclose(cloud.weights, cloud.cloud_water * radius ** 3 * spacing ** 3, rtol=1e-6)
 
 

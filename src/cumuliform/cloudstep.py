@@ -70,8 +70,8 @@ class CloudStep:
     """(k,) float32: R of eq. (16), each copy's scale."""
     copy_t0: np.ndarray
     """(k,) int32: the step each copy was selected (its growth began)."""
-    spacing_m: float
-    """The primitive's particle spacing: an unscaled particle stands for spacing^3 of air."""
+    copy_spacing: np.ndarray
+    """(k,) the particle spacing of each copy's primitive (m): an unscaled particle stands for spacing^3 of air."""
     sources: Mapping[str, FieldSource] = field(default_factory=dict, repr=False)
     """How to compute the fields that need the simulation: "cloud_water" (kg/kg), "temperature" (K)."""
     buffers: StepBuffers | None = field(default=None, repr=False)
@@ -138,7 +138,13 @@ class CloudStep:
 
     def copy_volumes(self) -> np.ndarray:
         """(k,) float64: m^3 of air each particle of each copy stands for, (R spacing)^3."""
-        return (self.copy_size.astype(np.float64) * self.spacing_m) ** 3
+        return (self.copy_size.astype(np.float64) * np.asarray(self.copy_spacing, np.float64)) ** 3
+
+    @property
+    def spacing_m(self) -> float:
+        """The typical spacing of neighbouring particles (m): the median over the copies of R x spacing."""
+        spacing = self.copy_size.astype(np.float64) * np.asarray(self.copy_spacing, np.float64)
+        return float(np.median(spacing)) if spacing.size else 0.0
 
     def count_per_level(self, levels: int) -> np.ndarray:
         counts = np.zeros(levels, np.int64)

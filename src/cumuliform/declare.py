@@ -63,10 +63,11 @@ __all__ = ["Declared", "Key", "Rule", "key", "keys_of", "rule", "rules_of", "tab
 _KEY = "cumuliform.declare.key"
 _TABLE = "cumuliform.declare.table"
 
-Kind = Literal["int", "float", "str", "bool", "choice", "ints", "floats", "pair"]
-_ITEM_KIND: dict[str, str] = {"ints": "int", "floats": "float", "pair": "int"}
+Kind = Literal["int", "float", "str", "bool", "choice", "ints", "floats", "choices", "pair"]
+_ITEM_KIND: dict[str, str] = {"ints": "int", "floats": "float", "choices": "choice", "pair": "int"}
 _TYPE_TEXT = {"int": "an integer", "float": "a number", "str": "a string", "bool": "true or false",
               "choice": "a string", "ints": "an array of integers", "floats": "an array of numbers",
+              "choices": "an array of strings",
               "pair": "two integers"}
 
 
@@ -139,6 +140,9 @@ class Key:
         if self.kind == "pair":
             noun = f"(nx, ny) with sides {bounds}" if bounds else "(nx, ny), two integers"
             return noun
+        if self.kind == "choices":
+            count = "one or more" if self.min_items == 1 else "an array"
+            return f"{count} of " + ", ".join(f'"{c}"' for c in self.choices)
         if self.kind in ("ints", "floats"):
             noun = self.noun or ("integers" if self.kind == "ints" else "numbers")
             count = "one or more" if self.min_items == 1 else (
@@ -172,7 +176,7 @@ class Key:
         """(the normalised value, None), or (value, what is allowed) when the value is bad."""
         if value is None:
             return (None, None) if self.nullable else (value, self.allowed())
-        if self.kind in ("ints", "floats", "pair"):
+        if self.kind in ("ints", "floats", "choices", "pair"):
             if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)):
                 return value, self.allowed()
             items = tuple(self._scalar(item) for item in value)
@@ -262,6 +266,8 @@ def _kind(hint: Any) -> tuple[Kind, bool, tuple[Any, ...]]:
             return "pair", False, ()
         if len(args) == 2 and args[1] is Ellipsis and args[0] in (int, float):
             return ("ints" if args[0] is int else "floats"), False, ()
+        if len(args) == 2 and args[1] is Ellipsis and typing.get_origin(args[0]) is Literal:
+            return "choices", False, typing.get_args(args[0])
     if hint in (int, float, str, bool):
         return hint.__name__, False, ()
     raise TypeError(f"a declared key cannot have the type {hint!r}: teach cumuliform.declare about it")

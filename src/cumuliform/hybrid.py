@@ -7,6 +7,7 @@ computed in any order or in parallel.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -15,8 +16,9 @@ import numpy as np
 
 from cumuliform.atmosphere import VapourRecord, simulate
 from cumuliform.cloudstep import CloudStep, StepBuffers
-from cumuliform.mapping import CloudMapper, Genealogy, PrimitiveFrames, build_genealogy
+from cumuliform.mapping import CloudMapper, Genealogy, PrimitiveFrames, PrimitiveLibrary, build_genealogy
 from cumuliform.primitive.cache import cached_primitive
+from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import PrimitiveSet
 from cumuliform.scene import Scene
 
@@ -31,7 +33,8 @@ ATMOSPHERE_STREAM, MAPPING_STREAM = 1, 2
 class HybridSimulation:
     scene: Scene
     density: np.ndarray
-    primitive: PrimitiveSet
+    primitives: tuple[PrimitiveSet, ...]
+    """One per species of ``scene.mapping.species``, in its order."""
     record: VapourRecord
     genealogy: Genealogy
     mapper: CloudMapper
@@ -41,19 +44,22 @@ class HybridSimulation:
     def build(cls, scene: Scene, primitive: PrimitiveSet | None = None,
               progress: Phase | None = None) -> "HybridSimulation":
         """Run the cheap forward pass of ``scene``. ``primitive``: a primitive set to use instead of the scene's
-        cached one (its frame dt must equal the atmosphere's dt: the two clocks share it)."""
+        cached "figure2" one (its frame dt must equal the atmosphere's dt: the two clocks share it); the other
+        species come from the cache (simulated on first use)."""
         timings: dict[str, float] = {}
         started = time.perf_counter()
         density = scene.density_map()
         timings["density_map"] = time.perf_counter() - started
 
         started = time.perf_counter()
-        if primitive is None:
-            primitive = cached_primitive(scene.primitive, _phase(progress, "primitive"))[0]
-        if abs(primitive.frame_dt_s - scene.atmosphere.dt_s) > 1e-9:
-            raise ValueError(f"the primitive's frame dt ({primitive.frame_dt_s} s) differs from the atmosphere's "
-                             f"dt_s ({scene.atmosphere.dt_s} s): the paper's two clocks share one dt")
-        frames = PrimitiveFrames.from_primitive(primitive)
+        primitives = tuple(primitive if name == "figure2" and primitive is not None else
+                           cached_primitive(species_parameters(scene, name), _phase(progress, "primitive"))[0]
+                           for name in scene.mapping.species)
+        for name, each in zip(scene.mapping.species, primitives):
+            if abs(each.frame_dt_s - scene.atmosphere.dt_s) > 1e-9:
+                raise ValueError(f"the {name} primitive's frame dt ({each.frame_dt_s} s) differs from the "
+                                 f"atmosphere's dt_s ({scene.atmosphere.dt_s} s): the paper's two clocks share one dt")
+        frames = PrimitiveLibrary([PrimitiveFrames.from_primitive(each) for each in primitives])
         timings["primitive"] = time.perf_counter() - started
 
         started = time.perf_counter()
@@ -68,7 +74,7 @@ class HybridSimulation:
                                     seed=np.random.SeedSequence(seeds.entropy,
                                                                 spawn_key=(MAPPING_STREAM, scene.mapping.seed)))
         timings["genealogy"] = time.perf_counter() - started
-        return cls(scene, density, primitive, record, genealogy, CloudMapper(genealogy, record, frames), timings)
+        return cls(scene, density, primitives, record, genealogy, CloudMapper(genealogy, record, frames), timings)
 
     @property
     def steps(self) -> int:
@@ -88,28 +94,28 @@ class HybridSimulation:
 
     @property
     def nbytes(self) -> int:
-        """What the simulation holds: vapour record, genealogy, the primitive's frames (memory-mapped)."""
-        primitive = self.primitive
-        return int(self.record.nbytes + self.genealogy.nbytes + primitive.positions.nbytes
-                   + primitive.cloud_water.nbytes + primitive.temperature.nbytes)
+        """What the simulation holds: vapour record, genealogy, the primitives' frames (memory-mapped)."""
+        frames = sum(p.positions.nbytes + p.cloud_water.nbytes + p.temperature.nbytes for p in self.primitives)
+        return int(self.record.nbytes + self.genealogy.nbytes + frames)
 
     def mapped_particle_spacing(self) -> float:
-        """The typical distance between neighbouring cloud particles: the primitive's spacing times the median copy
-        size R (copies scale the primitive by R)."""
-        sizes = self.genealogy.size
-        return self.mapper.primitive.spacing_m * (float(np.median(sizes)) if sizes.size else 1.0)
+        """The typical distance between neighbouring cloud particles: the median over the copies of their
+        primitive's spacing times their size R (copies scale their primitive by R)."""
+        g = self.genealogy
+        if not g.size.size:
+            return float(self.mapper.library.spacing(np.zeros(1, np.int8))[0])
+        return float(np.median(g.size * self.mapper.library.spacing(g.species)))
 
     def max_cloud_water(self) -> float:
-        """The primitive's largest cloud water (kg/kg): the most a voxel may hold where copies overlap."""
-        water = self.primitive.cloud_water
-        return float(np.nanmax(water[-1])) if water.size else 0.0
+        """The primitives' largest cloud water (kg/kg): the most a voxel may hold where copies overlap."""
+        return max((float(np.nanmax(p.cloud_water[-1])) if p.cloud_water.size else 0.0) for p in self.primitives)
 
     def footprint(self) -> tuple[np.ndarray, np.ndarray]:
-        """World (lo, hi) of the density map's ground, from the ground to the top of the primitive's last frame."""
+        """World (lo, hi) of the density map's ground, from the ground to the top of the primitives' last frames."""
         ny, nx = self.density.shape
         cell = self.scene.atmosphere.cell_size_m
-        last = np.asarray(self.primitive.positions[-1, :, 2])
-        top = float(np.nanmax(last)) if np.isfinite(last).any() else 1000.0
+        tops = [np.asarray(p.positions[-1, :, 2]) for p in self.primitives]
+        top = max((float(np.nanmax(z)) for z in tops if np.isfinite(z).any()), default=1000.0)
         return np.array([0.0, 0.0, 0.0]), np.array([nx * cell, ny * cell, max(top, 1.0)])
 
     def vapour_particles(self, t: int) -> tuple[np.ndarray, np.ndarray]:
@@ -124,6 +130,16 @@ class HybridSimulation:
         return {"condensation_particles": self.record.n_condensed, "vapour_particles": self.record.n_vapour,
                 "cloud_particles_per_level": g.cloud_counts, "copies_per_level": g.copy_counts,
                 "max_level": g.max_level_reached}
+
+
+def species_parameters(scene: Scene, name: str) -> PrimitiveParams:
+    """The parameters of the primitive a scene's species ``name`` plays: the scene's own [primitive] for the paper's
+    "figure2", else the species library's (with the scene's [primitive] seed)."""
+    if name == "figure2":
+        return scene.primitive
+    from cumuliform.primitive.species import species_params
+
+    return dataclasses.replace(species_params(name), seed=scene.primitive.seed)
 
 
 def _phase(progress: Phase | None, name: str) -> Callable[..., None] | None:

@@ -40,6 +40,10 @@ MAX_WINDOW_STEPS = 1_000_000
 """Longest selection window or level delay, in steps (a scene has at most 100,000 steps)."""
 
 
+SPECIES_NAMES = Literal["figure2", "humilis", "mediocris", "congestus", "cumulonimbus"]
+"""The primitives a scene may name (cumuliform.primitive.species, and the paper's Figure 2 primitive)."""
+
+
 @dataclass(frozen=True)
 class MappingParams(Declared, table="mapping"):
     """Every constant of equations (10)-(16) and the selection windows.
@@ -68,6 +72,16 @@ class MappingParams(Declared, table="mapping"):
     min_size: float = key(0.1, "Smallest R of a copy that is made: a selected source whose R falls below it is "
                                "counted but makes no copy (at 0.1 the default primitive's cloud is 90 m wide and "
                                "250 m deep, about one voxel of a field's grid).", low=0.0, high=MAX_SIZE_SCALE)
+    species: tuple[Literal[SPECIES_NAMES], ...] = key(  # type: ignore[valid-type]
+        ("figure2",), 'The cloud species the copies play: one name, or several, picked per copy by the map value under '
+                      'its source (denser air, deeper clouds; see species_thresholds). "figure2" is the paper\'s '
+                      "primitive (its [primitive] particles, frames and seed); the others are "
+                      "`cumuliform primitive --species NAME`.", min_items=1)
+    species_thresholds: tuple[float, ...] = key((), "With several species: the map values at which the next one "
+                                                    "takes over, ascending (one fewer than the species; a copy over "
+                                                    "a cell of density f plays the first species whose threshold "
+                                                    "exceeds f, else the last).", low=0.0, high=1.0,
+                                                noun="map values")
     lifetime_s: float = key(0.0, "How long a copy lives before it begins to dissipate, from its selection (0: clouds "
                                  "never decay, as in the paper). A copy's children dissipate with it at the latest.",
                             unit="s", low=0.0, high=1e7)
@@ -82,6 +96,19 @@ class MappingParams(Declared, table="mapping"):
                       "in whole primitives, Nc[L-1](t) / Nf(last frame), which reproduces the paper's Table 1 "
                       "(docs/reproduction.md).")
     seed: int = key(0, "Seed of the random source selection (eq. 15).", low=0, inherit="seed")
+
+    @rule("species_thresholds", "One threshold fewer than species, ascending.")
+    def _thresholds(self) -> str | None:
+        need = len(self.species) - 1
+        if len(self.species_thresholds) != need:
+            return f"{need} map value{'s' if need != 1 else ''} for {len(self.species)} species"
+        if any(b <= a for a, b in zip(self.species_thresholds, self.species_thresholds[1:])):
+            return "ascending map values"
+        return None
+
+    def species_of(self, density: np.ndarray) -> np.ndarray:
+        """The species index (into ``species``) of copies over cells of map values ``density``."""
+        return np.searchsorted(np.asarray(self.species_thresholds), np.asarray(density), side="right").astype(np.int8)
 
     @rule("selection_ratio", "M[1] > 0: level 1 is mapped onto condensation particles, every other level onto "
                              "copies, so with M[1] = 0 there are no clouds.")
@@ -282,6 +309,86 @@ class PrimitiveFrames:
         return sizes[self.frame_of(s)[0]]
 
 
+class PrimitiveLibrary:
+    """The primitives a scene's copies play (one per species), and per-copy lookups into them: every function takes
+    each copy's species index beside its other per-copy arrays. One primitive: the paper's single set."""
+
+    def __init__(self, frames: PrimitiveFrames | tuple[PrimitiveFrames, ...] | list[PrimitiveFrames]) -> None:
+        self.frames = (frames,) if isinstance(frames, PrimitiveFrames) else tuple(frames)
+        if not self.frames:
+            raise ValueError("a scene needs at least one primitive")
+        dts = {f.frame_dt_s for f in self.frames}
+        if len(dts) != 1:
+            raise ValueError(f"the primitives' frame dts differ ({sorted(dts)} s): the copies share one clock")
+        self.frame_dt_s = self.frames[0].frame_dt_s
+        self._peaks: list[np.ndarray | None] = [None] * len(self.frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def groups(self, species: np.ndarray):
+        """(species index, its primitive, the positions in ``species`` of its copies) for every species present."""
+        species = np.asarray(species)
+        for k, frames in enumerate(self.frames):
+            where = np.flatnonzero(species == k)
+            if where.size:
+                yield k, frames, where
+
+    def _per_copy(self, species: np.ndarray, width: int, fn, *arrays: np.ndarray) -> np.ndarray:
+        """fn(primitive, *arrays[i][its copies]) for each species, gathered back in copy order."""
+        species = np.asarray(species)
+        out = np.zeros((species.size, width)) if width else np.zeros(species.size)
+        for _, frames, where in self.groups(species):
+            out[where] = fn(frames, *(np.asarray(a)[where] for a in arrays))
+        return out
+
+    def frame_of(self, species: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        s = np.asarray(s, np.float64)
+        f0, f1, w = np.zeros(s.size, np.int64), np.zeros(s.size, np.int64), np.zeros(s.size, np.float32)
+        for _, frames, where in self.groups(species):
+            f0[where], f1[where], w[where] = frames.frame_of(s[where])
+        return f0, f1, w
+
+    def count_at(self, species: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return self._per_copy(species, 0, lambda f, s: f.count_at(s), s).astype(np.int64)
+
+    def cloudy_count_at(self, species: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return self._per_copy(species, 0, lambda f, s: f.cloudy_count_at(s), s).astype(np.int64)
+
+    def n_particles(self, species: np.ndarray) -> np.ndarray:
+        """Nf(last frame) of each copy's primitive: what a whole primitive counts (eq. 13's "primitives" rule)."""
+        return np.array([f.n_particles for f in self.frames], np.int64)[np.asarray(species, np.int64)]
+
+    def spacing(self, species: np.ndarray) -> np.ndarray:
+        return np.array([f.spacing_m for f in self.frames])[np.asarray(species, np.int64)]
+
+    def anchor_at(self, species: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return self._per_copy(species, 3, lambda f, s: f.anchor_at(s), s)
+
+    def particle_positions(self, species: np.ndarray, particles: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return self._per_copy(species, 3, lambda f, p, s: f.particle_positions(p, s), particles, s)
+
+    def rise_at(self, species: np.ndarray, particles: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return self._per_copy(species, 0, lambda f, p, s: f.rise_at(p, s), particles, s)
+
+    def lean(self, wind: WindProfile, species: np.ndarray, size: np.ndarray, speed: np.ndarray,
+             base_z: np.ndarray) -> np.ndarray:
+        return self._per_copy(species, 2, lambda f, r, a, z: f.lean(wind, r, a, z), size, speed, base_z)
+
+    def most_water(self, k: int) -> np.ndarray:
+        """(F,) the most cloud water of each frame of primitive ``k`` (0 for frames without)."""
+        if self._peaks[k] is None:
+            water = self.frames[k].cloud_water
+            self._peaks[k] = np.array([np.nanmax(water[f], initial=0.0) for f in range(water.shape[0])],
+                                      np.float32)
+        return self._peaks[k]
+
+
+def as_library(primitives: PrimitiveLibrary | PrimitiveFrames) -> PrimitiveLibrary:
+    """A library as is; one primitive as the library of one species."""
+    return primitives if isinstance(primitives, PrimitiveLibrary) else PrimitiveLibrary(primitives)
+
+
 @dataclass(frozen=True)
 class Genealogy:
     """Every mapped copy, in order of selection (so parents precede children); arrays indexed by copy id."""
@@ -293,6 +400,7 @@ class Genealogy:
     speed: np.ndarray  # (C,) float32: A of eq. (16)
     size: np.ndarray  # (C,) float32: R of eq. (16)
     decay: np.ndarray  # (C,) float64: the step at which the copy begins to dissipate (inf: never)
+    species: np.ndarray  # (C,) int8: which primitive of the scene's library the copy plays
     cell: np.ndarray  # (C, 2) int32: ground cell (ix, iy) under the source at selection
     n_steps: int
     first_condensation_step: int
@@ -309,7 +417,8 @@ class Genealogy:
     @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.level, self.parent, self.parent_particle, self.t0, self.speed,
-                                      self.size, self.decay, self.cell, self.max_level_reached, self.cloud_counts,
+                                      self.size, self.decay, self.species, self.cell, self.max_level_reached,
+                                      self.cloud_counts,
                                       self.copy_counts, self.skipped))
 
     def dissipated(self, t: float, copies: np.ndarray | None = None) -> np.ndarray:
@@ -321,12 +430,13 @@ class Genealogy:
 
 
 def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: VapourRecord,
-                     primitive: PrimitiveFrames) -> np.ndarray:
+                     library: PrimitiveLibrary | PrimitiveFrames) -> np.ndarray:
     """Positions (k, 3) at step t of the sources of ``copies`` (eq. 12), float64.
 
     Level 1: the condensation particle's path, replayed from the vapour record. Level L >= 2: the parent copy's
     particle, i.e. the parent's own source plus R_parent times that primitive particle at the parent's s (eq. 10).
     """
+    library = as_library(library)
     copies = np.asarray(copies, np.int64)
     out = np.empty((copies.size, 3))
     first = genealogy.level[copies] == 1
@@ -336,23 +446,26 @@ def source_positions(t: int, copies: np.ndarray, genealogy: Genealogy, record: V
     if deeper.any():
         children = copies[deeper]
         out[deeper] = particle_of_copy(t, genealogy.parent[children].astype(np.int64),
-                                       genealogy.parent_particle[children], genealogy, record, primitive)
+                                       genealogy.parent_particle[children], genealogy, record, library)
     return out
 
 
 def particle_of_copy(t: int, copies: np.ndarray, particles: np.ndarray, genealogy: Genealogy, record: VapourRecord,
-                     primitive: PrimitiveFrames) -> np.ndarray:
+                     library: PrimitiveLibrary | PrimitiveFrames) -> np.ndarray:
     """Positions (k, 3) at step t of primitive particle ``particles[i]`` of copy ``copies[i]`` (eq. 10), as the
     mapping kernel places it."""
+    library = as_library(library)
     s = genealogy.speed[copies] * (t - genealogy.t0[copies])
-    offset = primitive.particle_positions(particles, s)
-    sources = source_positions(t, copies, genealogy, record, primitive)
+    species = genealogy.species[copies]
+    offset = library.particle_positions(species, particles, s)
+    sources = source_positions(t, copies, genealogy, record, library)
     size = genealogy.size[copies].astype(np.float64)
-    vertical = np.where(offset[:, 2] < 0, below_base_scale(size, sources[:, 2], primitive.anchor_at(s)[:, 2]), size)
+    anchor_z = library.anchor_at(species, s)[:, 2]
+    vertical = np.where(offset[:, 2] < 0, below_base_scale(size, sources[:, 2], anchor_z), size)
     placed = sources + offset * np.stack([size, size, vertical], axis=1)
     if not record.wind.calm:
-        lean = primitive.lean(record.wind, size, genealogy.speed[copies], sources[:, 2])
-        placed[:, :2] += lean * primitive.rise_at(particles, s)[:, None]
+        lean = library.lean(record.wind, species, size, genealogy.speed[copies], sources[:, 2])
+        placed[:, :2] += lean * library.rise_at(species, particles, s)[:, None]
     return placed
 
 
@@ -367,7 +480,7 @@ def below_base_scale(size: np.ndarray, source_z: np.ndarray, anchor_z: np.ndarra
 
 
 _COLUMNS = {"level": np.int8, "parent": np.int32, "parent_particle": np.int32, "t0": np.int32,
-            "speed": np.float32, "size": np.float32, "decay": np.float64}
+            "speed": np.float32, "size": np.float32, "decay": np.float64, "species": np.int8}
 
 
 class _Copies:
@@ -397,16 +510,20 @@ class _Copies:
                          skipped=skipped, dissipation_steps=dissipation_steps)
 
 
-def build_genealogy(params: MappingParams, record: VapourRecord, primitive: PrimitiveFrames, density: np.ndarray,
-                    cell_size_m: float, progress: Callable[[int, int], None] | None = None,
+def build_genealogy(params: MappingParams, record: VapourRecord, primitives: PrimitiveLibrary | PrimitiveFrames,
+                    density: np.ndarray, cell_size_m: float, progress: Callable[[int, int], None] | None = None,
                     seed: np.random.SeedSequence | int | None = None) -> Genealogy:
     """The forward pass of the paper's pseudocode (lines 9-37), recording every copy it maps.
 
     At each step t, for each level L <= Lmax whose window [ts[L], te[L]] holds t, new sources are selected until
     G[L](t) of eq. (13) have been (floor of it): level 1 among the Nv(t) condensation particles, level L among the
     Nc[L-1](t) cloud particles of level L - 1 (uniformly, eq. 15). Lmax grows when level-Lmax particles appear.
-    ``seed`` overrides ``params.seed`` (a scene derives it from its master seed).
+    ``seed`` overrides ``params.seed`` (a scene derives it from its master seed). ``primitives``: one per species of
+    ``params.species``, in its order.
     """
+    library = as_library(primitives)
+    if len(library) != len(params.species):
+        raise ValueError(f"{len(params.species)} species need as many primitives, not {len(library)}")
     rng = np.random.default_rng(params.seed if seed is None else seed)
     lives = np.random.default_rng(np.random.SeedSequence([params.seed, LIFETIME_STREAM]))  # its own stream
     dt = record.params.dt_s
@@ -427,7 +544,7 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
         the copies that have evaporated."""
         a = copies.arrays
         gone = (t - a["decay"]) >= dissipation
-        return np.where(gone, 0, primitive.count_at(a["speed"] * (t - a["t0"])))
+        return np.where(gone, 0, library.count_at(a["species"], a["speed"] * (t - a["t0"])))
 
     for t in range(n_steps + 1):
         counts = particles_now(t)
@@ -442,7 +559,8 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                 a = copies.arrays
                 candidates = np.flatnonzero((a["level"] == level - 1) & (a["decay"] > t))  # not dissipating
                 pool = int(counts[candidates].sum())
-                scale = pool / primitive.n_particles if params.count_rule == "primitives" else pool
+                whole = counts[candidates] / library.n_particles(a["species"][candidates])  # in primitives
+                scale = float(whole.sum()) if params.count_rule == "primitives" else pool
                 target = math.floor(params.ratio(level) * scale)
             new = target - selected[level]
             if new <= 0 or pool == 0:
@@ -455,17 +573,19 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                 # then one of those (the clear column under a cloud is not where clouds build)
                 a = copies.arrays
                 parent_s = a["speed"][candidates] * (t - a["t0"][candidates])
-                cloudy = primitive.cloudy_count_at(parent_s)
+                parent_species = a["species"][candidates]
+                cloudy = library.cloudy_count_at(parent_species, parent_s)
                 if cloudy.sum() == 0:
                     continue
                 cumulative = np.cumsum(cloudy)
                 which = np.searchsorted(cumulative, rng.integers(0, cumulative[-1], new), side="right")
                 parents = candidates[which]
-                frames = primitive.frame_of(parent_s[which])[0]
-                parent_particles = np.array([primitive.cloudy[f][rng.integers(0, primitive.cloudy[f].size)]
-                                             for f in frames], np.int64)
-                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped, dissipation)
-                sources = particle_of_copy(t, parents, parent_particles, genealogy, record, primitive)
+                frames = library.frame_of(parent_species[which], parent_s[which])[0]
+                pools = [library.frames[k].cloudy[f] for k, f in zip(parent_species[which], frames)]
+                parent_particles = np.array([pool_[rng.integers(0, pool_.size)] for pool_ in pools], np.int64)
+                genealogy = copies.genealogy(n_steps, ts1, max_level_reached, cloud_counts, copy_counts, skipped,
+                                             dissipation)
+                sources = particle_of_copy(t, parents, parent_particles, genealogy, record, library)
             ix = np.clip(np.floor(sources[:, 0] / cell_size_m).astype(np.int64), 0, nx - 1)
             iy = np.clip(np.floor(sources[:, 1] / cell_size_m).astype(np.int64), 0, ny - 1)
             f = density[iy, ix]
@@ -479,7 +599,7 @@ def build_genealogy(params: MappingParams, record: VapourRecord, primitive: Prim
                     decay = np.minimum(decay, copies.arrays["decay"][parents[made]])
             copies.add(level=np.full(made.sum(), level), parent=parents[made], parent_particle=parent_particles[made],
                        t0=np.full(made.sum(), t), speed=1.0 + params.speed_scale * f[made], size=size[made],
-                       decay=decay, cell=np.stack([ix, iy], axis=1)[made])
+                       decay=decay, species=params.species_of(f[made]), cell=np.stack([ix, iy], axis=1)[made])
             selected[level] += new
             skipped[level - 1] += new - made.sum()
             counts = particles_now(t)
@@ -578,11 +698,11 @@ def _copy_field(field, f0, f1, w, counts, offsets, sink, out):
 class CloudMapper:
     """Evaluates the cloud particles of any step from a genealogy (eq. 10-11); holds no per-step state."""
 
-    def __init__(self, genealogy: Genealogy, record: VapourRecord, primitive: PrimitiveFrames):
+    def __init__(self, genealogy: Genealogy, record: VapourRecord,
+                 primitives: PrimitiveLibrary | PrimitiveFrames) -> None:
         self.genealogy = genealogy
         self.record = record
-        self.primitive = primitive
-        self._water_peaks: np.ndarray | None = None
+        self.library = as_library(primitives)
 
     def count(self, t: int) -> int:
         return int(self.genealogy.cloud_counts[t].sum())
@@ -596,15 +716,17 @@ class CloudMapper:
 
     def step(self, t: int, buffers: StepBuffers | None = None) -> CloudStep:
         """Cloud particles at step t (eq. 10-11), with their fields on request. ``buffers``: reused across steps,
-        so evaluating a whole animation allocates nothing per particle."""
-        g = self.genealogy
+        so evaluating a whole animation allocates nothing per particle. Each species' copies are mapped by one
+        call of the kernel on its own primitive, into their places of the one output."""
+        g, library = self.genealogy, self.library
         if not 0 <= t <= g.n_steps:
             raise ValueError(f"step {t} is outside the simulation's steps 0..{g.n_steps}")
         copies = np.flatnonzero(g.t0 <= t)
         copies = copies[g.dissipated(t, copies) < 1.0]  # evaporated copies are gone
+        species = g.species[copies]
         s = g.speed[copies] * (t - g.t0[copies])
-        f0, f1, w = self.primitive.frame_of(s)
-        counts = self.primitive.counts[f0]
+        f0, f1, w = library.frame_of(species, s)
+        counts = library.count_at(species, s)
         offsets = np.zeros(copies.size + 1, np.int64)
         np.cumsum(counts, out=offsets[1:])
         total = int(offsets[-1])
@@ -615,40 +737,35 @@ class CloudMapper:
                              f"({buffers.max_particles:,})")
         else:
             out = buffers.get("positions", 3)
-        sources = source_positions(t, copies, g, self.record, self.primitive)
-        anchors = self.primitive.anchor_at(s)
-        below = below_base_scale(g.size[copies], sources[:, 2], anchors[:, 2]).astype(np.float32)
-        lean = self.primitive.lean(self.record.wind, g.size[copies], g.speed[copies], sources[:, 2])
-        _map_copies(self.primitive.positions, f0, f1, w, counts, offsets, sources, g.size[copies], anchors, below,
-                    self.primitive.rise, lean.astype(np.float32), out)
-        fields = {name: self._field_source(values, evaporates) for name, values, evaporates in
-                  (("cloud_water", self.primitive.cloud_water, True), ("temperature", self.primitive.temperature,
-                                                                       False))
-                  if values is not None}
-        return CloudStep(t, self.primitive.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
-                         g.level[copies], g.size[copies], g.t0[copies], self.primitive.spacing_m, fields, buffers)
+        sources = source_positions(t, copies, g, self.record, library)
+        anchors = library.anchor_at(species, s)
+        size = g.size[copies]
+        below = below_base_scale(size, sources[:, 2], anchors[:, 2]).astype(np.float32)
+        lean = library.lean(self.record.wind, species, size, g.speed[copies], sources[:, 2]).astype(np.float32)
+        for _, frames, mine in library.groups(species):
+            _map_copies(frames.positions, f0[mine], f1[mine], w[mine], counts[mine], offsets[mine], sources[mine],
+                        size[mine], anchors[mine], below[mine], frames.rise, lean[mine], out)
+        fields = {name: self._field_source(name, name == "cloud_water") for name in ("cloud_water", "temperature")
+                  if all(getattr(frames, name) is not None for frames in library.frames)}
+        return CloudStep(t, library.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
+                         g.level[copies], size, g.t0[copies], library.spacing(species), fields, buffers)
 
-    def _field_source(self, values: np.ndarray, evaporates: bool):
+    def _field_source(self, name: str, evaporates: bool):
         """A per-particle primitive field (cloud water, temperature), interpolated in s like the positions. A
         dissipating copy's cloud water falls by the same amount everywhere, up to the frame's most at the end, so
         its thin edges clear first and the cloud shrinks to its core."""
         def compute(step: CloudStep, out: np.ndarray | None) -> np.ndarray:
-            g = self.genealogy
+            g, library = self.genealogy, self.library
+            species = g.species[step.copies]
             s = g.speed[step.copies] * (step.step - g.t0[step.copies])
-            f0, f1, w = self.primitive.frame_of(s)
+            f0, f1, w = library.frame_of(species, s)
             if out is None:
                 out = np.empty(step.n_particles, np.float32)
-            sink = np.zeros(step.copies.size, np.float32)
-            if evaporates:
-                sink = (g.dissipated(step.step, step.copies) * self._most_water()[f0]).astype(np.float32)
-            _copy_field(values, f0, f1, w, self.primitive.counts[f0], step.offsets, sink, out)
+            gone = g.dissipated(step.step, step.copies) if evaporates else np.zeros(step.copies.size)
+            counts = np.diff(step.offsets)
+            for k, frames, mine in library.groups(species):
+                sink = (gone[mine] * library.most_water(k)[f0[mine]]).astype(np.float32)
+                _copy_field(getattr(frames, name), f0[mine], f1[mine], w[mine], counts[mine], step.offsets[mine],
+                            sink, out)
             return out[: step.n_particles]
         return compute
-
-    def _most_water(self) -> np.ndarray:
-        """(F,) the most cloud water of each primitive frame (0 for frames without)."""
-        if self._water_peaks is None:
-            water = self.primitive.cloud_water
-            self._water_peaks = np.array([np.nanmax(water[f], initial=0.0) for f in range(water.shape[0])],
-                                         np.float32)
-        return self._water_peaks

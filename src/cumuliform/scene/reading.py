@@ -71,8 +71,9 @@ class _Shape(BaseModel):
 
 
 def _one_or_many(value: Any) -> Any:
-    """A single number where an array is expected means a one-item array: ``selection_ratio = 0.3``."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
+    """A single value where an array is expected means a one-item array: ``selection_ratio = 0.3``,
+    ``species = "mediocris"``."""
+    if isinstance(value, (int, float, str)) and not isinstance(value, bool):
         return [value]
     return value
 
@@ -83,7 +84,7 @@ _PYTHON_TYPES: dict[str, type] = {"int": int, "float": float, "str": str, "bool"
 def _file_type(k: Key) -> Any:
     if k.parse is not None:
         return Annotated[Any, PlainValidator(k.parse)]
-    if k.kind in ("ints", "floats", "pair"):
+    if k.kind in ("ints", "floats", "choices", "pair"):
         return Annotated[list[_PYTHON_TYPES[k.item_kind]], BeforeValidator(_one_or_many)]  # type: ignore[misc]
     return _PYTHON_TYPES[k.kind]
 

@@ -69,6 +69,8 @@ def _toml_type(k: Key) -> str:
         return k.toml_type
     if k.kind == "choice":
         return "one of " + ", ".join(toml_value(choice) for choice in k.choices)
+    if k.kind == "choices":
+        return "string or array of strings, each one of " + ", ".join(toml_value(choice) for choice in k.choices)
     return _TOML_TYPES[k.kind]
 
 
