@@ -174,6 +174,8 @@ def _with_overrides(args: argparse.Namespace, scene: Scene) -> Scene:
         changes["renderer"] = args.renderer
     if args.spp is not None:
         changes["mitsuba_spp"] = args.spp
+    if args.vapour is not None:
+        changes["vapour"] = args.vapour
     try:
         camera = dataclasses.replace(scene.camera, view=args.view) if args.view else scene.camera
         return dataclasses.replace(scene, render=dataclasses.replace(scene.render, **changes), camera=camera)
@@ -327,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--shading", choices=("physical", "paper"), help="shading model")
     run.add_argument("--renderer", choices=("builtin", "mitsuba"),
                      help="builtin (fast, default) or mitsuba (path traced, multiple scattering: final quality)")
+    run.add_argument("--vapour", action=argparse.BooleanOptionalAction, default=None,
+                     help="draw the water-vapour and condensation particles, as the paper's Figure 5 (default: the "
+                          "scene's [render] vapour)")
     run.add_argument("--spp", type=_int_at_least(1), help="samples per pixel of the mitsuba renderer (default 64)")
     run.add_argument("--exr", action="store_true", help="also write float OpenEXR frames (same as --export exr)")
     run.add_argument("--export", metavar="KINDS",

@@ -27,10 +27,19 @@ from cumuliform.render import tonemap
 from cumuliform.render.registry import RENDERERS, Lights
 from cumuliform.render.camera import Camera, CameraParams
 from cumuliform.render.params import RenderParams
+from cumuliform.render.points import draw_particles, transmittance_to_points
 from cumuliform.volume import SplatWorkspace, animation_grid, sample_steps, splat_with_loss, weighted_mean
 
 FRAME_FORMAT_VERSION = 5
 """Bumped when a change to simulation or rendering changes the pictures, so old frames are not reused."""
+
+VAPOUR_COLOUR = np.array([0.62, 0.66, 0.74], np.float32)
+CONDENSATION_COLOUR = np.array([1.0, 1.0, 1.0], np.float32)
+"""Linear radiance of the drawn particles: vapour a light blue-grey under the white of sunlit cloud (radiance about
+1), condensation particles as bright as it (the paper draws them "lighter white than the cloud particles")."""
+VAPOUR_OPACITY = 0.8
+VAPOUR_RADIUS_PX = 1.3
+"""Disc radius at 960 pixels across, in proportion at other widths."""
 
 DENSITY_GRIDS = 2
 """Grids of 4 bytes per voxel a frame holds: the weights' splat and the density capped from it."""
@@ -84,13 +93,25 @@ class FrameEvaluation:
             density = self.density()
             started = time.perf_counter()
             job = self.job
-            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, job.camera(self.cloud.step),
-                                                              job.lights, job.params, self.threads, self.cloud.step)
+            camera = job.camera(self.cloud.step)
+            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, camera, job.lights, job.params,
+                                                              self.threads, self.cloud.step)
+            if job.params.vapour:
+                self._draw_vapour(camera, density)
             self.timings["render"] += time.perf_counter() - started
         return self._hdr
 
     def rgb8(self) -> np.ndarray:
         return tonemap(self.hdr(), self.job.params.exposure)
+
+    def _draw_vapour(self, camera: Camera, density: np.ndarray) -> None:
+        """The step's vapour particles (light) and condensation particles (brighter) over the picture."""
+        positions, condensed = self.job.sim.vapour_particles(self.cloud.step)
+        seen = transmittance_to_points(density, self.grid, camera.position, positions,
+                                       self.job.params.settings().extinction_per_qc)
+        radius = VAPOUR_RADIUS_PX * camera.width / 960.0
+        for which, colour in ((~condensed, VAPOUR_COLOUR), (condensed, CONDENSATION_COLOUR)):
+            draw_particles(self._hdr, camera, positions[which], colour, VAPOUR_OPACITY, radius, seen[which])
 
 
 @dataclass

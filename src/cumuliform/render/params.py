@@ -64,6 +64,8 @@ class RenderParams(Declared, table="render"):
     sky_strength: float = key(0.3, "Sky radiance scale (pale blue; 0.3 gives a bright afternoon sky at the default "
                                    "exposure).", low=0.0, high=1000.0)
     ground: bool = key(True, "Draw a ground plane (z = 0) with the clouds' shadows.")
+    vapour: bool = key(False, "Draw the water-vapour particles (light, small) and the condensation particles "
+                              "(brighter), seen through the clouds in front of them, as the paper's Figure 5 does.")
     octaves: int = key(8, "Octaves of the multiple-scattering approximation (1: single scattering; RenderSettings "
                           "takes 1..16).", low=1, high=16)
     max_voxels: int = key(8_000_000, "Voxel budget of the density grid (its resolution follows from the "
