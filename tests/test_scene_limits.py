@@ -62,6 +62,7 @@ RULE_CASES = [
     ('[camera]\nview = "custom"\nkey_steps = [10, 5]\n', "camera", "key_steps", "ascending steps"),
     ("[render]\nstart_step = 300\nend_step = 200\n", "render", "start_step", "<= end_step = 200"),
     ("[render]\nend_step = 501\n", "render", "end_step", "<= [scene] steps = 500"),
+    ("[render]\nframes = [100, 600]\n", "render", "frames", "600 is not"),
     ("[paper]\nframes_shown = [100, 501]\n", "paper", "frames_shown", "<= [scene] steps = 500"),
     ("[render]\nwidth = 9000\nheight = 9000\n", "render", "width", "9000 x 9000 = 81,000,000"),
     ('[render]\nrenderer = "mitsuba"\nmitsuba_spp = 4096\nwidth = 1920\nheight = 1080\n', "render", "mitsuba_spp",

@@ -234,6 +234,22 @@ def _run_command(args: argparse.Namespace) -> None:
               f"{Path(args.out) / 'stats.json'}")
 
 
+def _report_command(args: argparse.Namespace) -> None:
+    from cumuliform.reproduction import build_report
+
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()] if args.presets else None
+    width, _, height = args.resolution.lower().partition("x")
+    if not (width.isdigit() and height.isdigit()):
+        raise CommandError(f"--resolution {args.resolution!r}: expected WIDTHxHEIGHT, e.g. 480x270")
+    with _PhaseBars(args.quiet) as progress:
+        try:
+            page = build_report(args.out, presets, int(width), int(height), progress=progress)
+        except ValueError as error:
+            raise CommandError(str(error)) from None
+    if not args.quiet:
+        print(f"wrote {page}")
+
+
 def _parse_bytes(text: str) -> int:
     """'512M', '8G', '1.5GiB' or a plain number of bytes."""
     units = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
@@ -356,6 +372,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--threads-per-worker", type=_int_at_least(1), metavar="N",
                      help="Numba threads per Dask worker (default: the cores divided among local workers; on an "
                           "existing cluster, each worker's cores)")
+    report = commands.add_parser(
+        "report", help="the paper reproduced: every figure and Table 1 beside ours, in one HTML page",
+        description="Run the presets at the steps the paper's figures show (cached primitives, resumable frames) "
+                    "and write one self-contained HTML page: Table 1 with our counts and times, Figures 2, 3 and "
+                    "5-9, and the checks that hold the physics.")
+    report.add_argument("--out", default="out/report", help="output directory (default: out/report)")
+    report.add_argument("--presets", metavar="NAMES", help="comma list of presets (default: all)")
+    report.add_argument("--resolution", default="480x270", metavar="WxH", help="size of each frame (default 480x270)")
+    report.add_argument("--quiet", action="store_true", help="no progress bars or summary")
+    report.set_defaults(handler=_report_command)
     return parser
 
 

@@ -43,6 +43,8 @@ class RenderParams(Declared, table="render"):
     start_step: int = key(-1, "First rendered step; -1: 20 steps before the first condensation (nothing to see "
                               "before it).", unit="steps", low=-1)
     end_step: int = key(-1, "Last rendered step; -1: the scene's last step.", unit="steps", low=-1)
+    frames: tuple[int, ...] = key((), "Exactly these steps instead of start_step, end_step and every_steps (e.g. the "
+                                      "paper's frames).", unit="steps", low=0, noun="steps")
     shading: Literal["physical", "paper"] = key(
         "physical", '"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the '
                     "paper's emission-absorption with primary scattering (docs/rendering.md).")
@@ -105,6 +107,8 @@ class RenderParams(Declared, table="render"):
 
     def steps(self, last_step: int, first_condensation_step: int) -> list[int]:
         """The simulation steps that become frames, ascending, always ending at the last one asked for."""
+        if self.frames:
+            return sorted({min(step, last_step) for step in self.frames})
         end = last_step if self.end_step < 0 else min(self.end_step, last_step)
         if self.start_step >= 0:
             start = self.start_step

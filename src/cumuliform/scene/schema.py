@@ -328,6 +328,11 @@ class Scene(Declared, table="scene"):
         return (f"fewer steps, or fewer vapour particles: the vapour record would take up to {size / 2**30:,.0f} "
                 f"GiB (over {MAX_RECORD_BYTES / 2**30:g} GiB)")
 
+    @rule("frames", "[render] frames <= [scene] steps.", table="render")
+    def _frames_in_scene(self) -> str | None:
+        late = [step for step in self.render.frames if step > self.steps]
+        return None if not late else f"steps <= [scene] steps = {self.steps} ({late[0]} is not)"
+
     @rule("start_step", "[render] start_step <= [scene] steps.", table="render")
     def _start_in_scene(self) -> str | None:
         return None if self.render.start_step <= self.steps else f"<= [scene] steps = {self.steps}, or -1"
