@@ -6,7 +6,8 @@ import pytest
 from cumuliform.primitive.cache import cache_path, cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import growth_curves
-from cumuliform.primitive.simulate import disk_lattice, disk_lattice_size, emission_schedule, simulate_primitive
+from cumuliform.primitive.simulate import (PrimitiveSimulation, disk_lattice, disk_lattice_size, emission_schedule,
+                                           simulate_primitive)
 
 SMALL = PrimitiveParams(particles=1500, frames=40)
 
@@ -48,6 +49,22 @@ def test_emission_schedule_reaches_the_particle_count_at_the_last_frame():
         assert all(layer.count <= len(disk_lattice(layer.radius_m, params.spacing_m)) for layer in layers)
         speeds = {round(layer.speed_m_s, 9) for layer in layers}
         assert len(speeds) == 1  # one inflow speed: layers one spacing apart never overlap
+
+
+def test_the_source_duration_and_warm_core_shape_the_emission():
+    params = PrimitiveParams(particles=1500, frames=40, source_duration_s=200.0, source_noise_K=0.0,
+                             source_core_excess_K=2.0)
+    layers = emission_schedule(params)
+    assert sum(layer.count for layer in layers) == 1500
+    assert layers[-1].time_s <= 200.0 + 1e-6 < layers[-1].time_s + params.spacing_m / layers[0].speed_m_s
+    sim = PrimitiveSimulation(params)
+    sim.advance_to(0.0)  # the first layer
+    P = sim.particles
+    t_src, _ = params.source_air()
+    r = np.hypot(P.live("x"), P.live("y")) / layers[0].radius_m
+    excess = P.live("temperature") - t_src
+    np.testing.assert_allclose(excess, 2.0 * np.clip(1 - r ** 2, 0, 1), atol=0.25)  # jitter moves r by 5 %
+    assert excess[np.argmin(r)] > 1.9
 
 
 def test_default_primitive_matches_paper_figure_2_counts(default_primitive_set):
@@ -112,7 +129,8 @@ def test_cache_key_depends_on_every_parameter():
 
 
 @pytest.mark.parametrize("field, value", [("particles", 0), ("frames", 1), ("spacing_m", -1.0), ("cfl", 2.0),
-                                          ("source_radius_m", 10.0), ("max_density_error", 0.5)])
+                                          ("source_radius_m", 10.0), ("max_density_error", 0.5),
+                                          ("source_height_m", 20.0), ("source_duration_s", 2000.0)])
 def test_bad_parameters_are_rejected_by_name(field, value):
     with pytest.raises(ValueError, match=field):
         PrimitiveParams(**{field: value})

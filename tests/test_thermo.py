@@ -5,7 +5,7 @@ import pytest
 
 from cumuliform.primitive import sph
 from cumuliform.primitive.thermo import (CP_DRY, DRY_LAPSE, EPSILON, GRAVITY, LATENT_HEAT, R_DRY,
-                                         environment_temperature, pressure_at, saturation_adjustment,
+                                         environment_humidity, environment_temperature, pressure_at, saturation_adjustment,
                                          saturation_mixing_ratio, saturation_vapour_pressure)
 
 
@@ -78,3 +78,14 @@ def test_environment_sounding_is_piecewise_linear_and_extrapolates():
     assert environment_temperature(500.0, heights, temps) == pytest.approx(295.0)
     assert environment_temperature(1500.0, heights, temps) == pytest.approx(287.5)
     assert environment_temperature(3000.0, heights, temps) == pytest.approx(280.0)  # last slope continues
+
+
+def test_environment_humidity_is_piecewise_linear_and_constant_beyond_the_knots():
+    heights = np.array([0.0, 520.0, 1480.0, 2000.0])
+    humidity = np.array([0.76, 0.94, 0.79, 0.28])
+    z = np.concatenate([np.linspace(-100.0, 2500.0, 541), heights])
+    expected = np.interp(z, heights, humidity)  # NumPy's interpolation is constant beyond the ends
+    assert [environment_humidity(v, heights, humidity) for v in z] == pytest.approx(expected, abs=1e-12)
+    # a constant profile stays exactly constant (the default primitive's humidity, bit for bit)
+    flat = np.full(4, 0.6)
+    assert {environment_humidity(v, heights, flat) for v in z} == {0.6}

@@ -17,7 +17,6 @@ from . import sph
 from .neighbours import build_grid
 from .params import PrimitiveParams
 from .primitive_set import PrimitiveSet
-from .thermo import pressure_at, saturation_mixing_ratio
 
 Progress = Callable[[int, int, int], None]
 """progress(frames_done, frames_total, particles_now)."""
@@ -99,13 +98,14 @@ class SourceLayer:
 
 
 def emission_schedule(params: PrimitiveParams) -> list[SourceLayer]:
-    """Layers emitted by the source over all but the last frame, through a disk whose radius grows linearly from
-    ``source_radius_start_m`` to ``source_radius_m`` (the cloud's root widens as it matures).
+    """Layers emitted by the source for ``source_duration_s`` (default: all but the last frame), through a disk
+    whose radius grows linearly from ``source_radius_start_m`` to ``source_radius_m`` (the cloud's root widens
+    as it matures).
 
     Layers leave one particle spacing apart at one inflow speed, found by bisection so that the last layer is
-    emitted by the last frame; that layer is cut so the final frame holds exactly ``params.particles``.
+    emitted by the end of the emission; that layer is cut so the final frame holds exactly ``params.particles``.
     """
-    span = (params.frames - 1) * params.frame_dt_s
+    span = params.source_duration_s or (params.frames - 1) * params.frame_dt_s
 
     def layers_at(speed: float) -> list[SourceLayer]:
         interval = params.spacing_m / speed
@@ -156,6 +156,7 @@ class PrimitiveSimulation:
         self.mass = lattice_mass(params.spacing_m, self.h)
         self.factor_limit = FACTOR_LIMIT * lattice_factor(params.spacing_m, self.h, self.mass)
         self.knot_heights, self.knot_temperatures = params.sounding.knots()
+        self.knot_humidities = params.sounding.humidity_knots()
         self.rng = np.random.default_rng(params.seed)
         self.schedule = emission_schedule(params) if emit else []
         self.particles = _Particles.allocate(params.particles)
@@ -172,23 +173,12 @@ class PrimitiveSimulation:
     # -- environment -------------------------------------------------------------------------------------
     def environment(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Environment temperature and vapour mixing ratio at heights z (for sources, tests and plots)."""
-        s = self.params.sounding
-        te = np.interp(z, self.knot_heights, self.knot_temperatures)
-        above = z > self.knot_heights[-1]
-        slope = (self.knot_temperatures[-1] - self.knot_temperatures[-2]) / (self.knot_heights[-1] - self.knot_heights[-2])
-        te = np.where(above, self.knot_temperatures[-1] + slope * (z - self.knot_heights[-1]), te)
-        qe = np.array([s.relative_humidity * saturation_mixing_ratio(t, pressure_at(h, s.surface_pressure_Pa,
-                       s.scale_height_m)) for t, h in zip(np.atleast_1d(te), np.atleast_1d(z))])
-        return te, qe
+        return self.params.sounding.environment(z)
 
     # -- emission ----------------------------------------------------------------------------------------
     def _emit_due(self) -> None:
         p = self.params
-        s = p.sounding
-        te, _ = self.environment(np.array([p.source_height_m]))
-        t_src = te[0] + p.source_excess_K
-        q_src = p.source_relative_humidity * saturation_mixing_ratio(
-            t_src, pressure_at(p.source_height_m, s.surface_pressure_Pa, s.scale_height_m))
+        t_src, q_src = p.source_air()
         while self.next_layer < len(self.schedule) and self.schedule[self.next_layer].time_s <= self.time + 1e-6:
             layer = self.schedule[self.next_layer]
             parts = self.particles
@@ -207,6 +197,9 @@ class PrimitiveSimulation:
             parts.vy[sl] = 0.0
             parts.vz[sl] = layer.speed_m_s
             parts.temperature[sl] = t_src + self.rng.normal(0.0, p.source_noise_K, k)
+            if p.source_core_excess_K:
+                rim = np.hypot(offsets[:, 0], offsets[:, 1]) / layer.radius_m
+                parts.temperature[sl] += p.source_core_excess_K * np.clip(1.0 - rim ** 2, 0.0, 1.0)
             parts.vapour[sl] = q_src
             parts.cloud[sl] = 0.0
             parts.ident[sl] = np.arange(parts.n, parts.n + k)
@@ -259,7 +252,7 @@ class PrimitiveSimulation:
         sph.non_pressure_rates(*pos, *vel, *thermo, *nb, self.mass, self.h, REST_DENSITY, density,
                                p.viscosity_m2_s, p.thermal_diffusivity_m2_s, p.entrainment_per_s,
                                p.surface_drag_per_s, self.knot_heights, self.knot_temperatures,
-                               s.relative_humidity, s.surface_pressure_Pa, s.scale_height_m, *rates)
+                               self.knot_humidities, s.surface_pressure_Pa, s.scale_height_m, *rates)
         sph.integrate_rates(*vel, *thermo, *rates, dt)
         self.iterations["density"] += self._solve(pos, vel, nb, dt, False, p.max_density_error)
         self.vmax = sph.advance(*pos, *vel, *thermo, dt, 0.5 * p.spacing_m, s.surface_pressure_Pa, s.scale_height_m)

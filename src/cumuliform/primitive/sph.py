@@ -17,7 +17,7 @@ from .neighbours import RUNS, neighbour_run, voxel_coords
 CHUNK = 256
 """Particles per parallel chunk in kernels that sum: each chunk sums serially and the chunk sums are added in
 order, so convergence decisions, and hence the whole primitive, do not depend on the thread count."""
-from .thermo import (DRY_LAPSE, GRAVITY, VIRTUAL_FACTOR, environment_temperature, pressure_at,
+from .thermo import (DRY_LAPSE, GRAVITY, VIRTUAL_FACTOR, environment_humidity, environment_temperature, pressure_at,
                      saturation_adjustment, saturation_mixing_ratio)
 
 
@@ -164,7 +164,7 @@ def apply_pressure(x, y, z, vx, vy, vz, cell_of, nx, ny, nz, cell_start, mass, h
 @njit(cache=True, fastmath=True, parallel=True)
 def non_pressure_rates(x, y, z, vx, vy, vz, temperature, vapour, cloud, cell_of, nx, ny, nz, cell_start,
                        mass, h, rest_density, density, viscosity, diffusivity, entrainment, drag,
-                       knot_heights, knot_temperatures, env_humidity, surface_pressure, scale_height,
+                       knot_heights, knot_temperatures, knot_humidities, surface_pressure, scale_height,
                        ax, ay, az, dtemp, dvapour, dcloud):
     """Accelerations and rates of change of T, q_v, q_c from everything but pressure.
 
@@ -203,7 +203,7 @@ def non_pressure_rates(x, y, z, vx, vy, vz, temperature, vapour, cloud, cell_of,
                 lqc += (cloud[i] - cloud[j]) * w
         te = environment_temperature(z[i], knot_heights, knot_temperatures)
         p = pressure_at(z[i], surface_pressure, scale_height)
-        qe = env_humidity * saturation_mixing_ratio(te, p)
+        qe = environment_humidity(z[i], knot_heights, knot_humidities) * saturation_mixing_ratio(te, p)
         exposure = min(max(1.0 - density[i] / rest_density, 0.0), 1.0)
         mix = entrainment * exposure
         tv = temperature[i] * (1.0 + VIRTUAL_FACTOR * vapour[i])

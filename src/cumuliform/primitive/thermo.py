@@ -72,3 +72,19 @@ def environment_temperature(z: float, knot_heights: np.ndarray, knot_temperature
         k += 1
     slope = (knot_temperatures[k + 1] - knot_temperatures[k]) / (knot_heights[k + 1] - knot_heights[k])
     return knot_temperatures[k] + slope * (z - knot_heights[k])
+
+
+@njit(cache=True, fastmath=True)
+def environment_humidity(z: float, knot_heights: np.ndarray, knot_humidities: np.ndarray) -> float:
+    """Piecewise-linear relative humidity of the sounding; constant beyond its first and last knots (a linear
+    extrapolation would leave [0, 1])."""
+    n = knot_heights.shape[0]
+    if z <= knot_heights[0]:
+        return knot_humidities[0]
+    if z >= knot_heights[n - 1]:
+        return knot_humidities[n - 1]
+    k = 0
+    while z > knot_heights[k + 1]:
+        k += 1
+    slope = (knot_humidities[k + 1] - knot_humidities[k]) / (knot_heights[k + 1] - knot_heights[k])
+    return knot_humidities[k] + slope * (z - knot_heights[k])
