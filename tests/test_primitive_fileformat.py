@@ -536,3 +536,28 @@ def test_written_file_mode_honours_umask(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_the_file_records_the_sounding_and_reads_files_from_before_humidity_profiles(tmp_path: Path) -> None:
+    """Format 1 needs no new version: the sounding lives in the header's params. A file written before
+    soundings had humidity profiles (one relative humidity, no name) still reads and its params still parse."""
+    from cumuliform.primitive.params import PrimitiveParams
+    from cumuliform.primitive.species import species_params
+
+    params = species_params("cumulonimbus")
+    primitive = make_primitive()
+    primitive.params = params.to_dict()
+    path = write_primitive(tmp_path / f"cb{SUFFIX}", primitive)
+    stored = read_primitive(path)
+    assert PrimitiveParams.from_dict(stored.params) == params
+    assert stored.params["sounding"]["name"].startswith("Weisman-Klemp")
+    assert len(stored.params["sounding"]["relative_humidity"]) == len(params.sounding.heights_m)
+
+    old = PrimitiveParams().to_dict()
+    for key in ("source_core_excess_K", "source_duration_s"):
+        del old[key]
+    del old["sounding"]["name"]
+    primitive.params = old
+    stored = read_primitive(write_primitive(tmp_path / f"old{SUFFIX}", primitive))
+    assert FORMAT_VERSION == 1
+    assert PrimitiveParams.from_dict(stored.params).sounding.relative_humidity == 0.6

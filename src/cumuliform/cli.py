@@ -14,9 +14,9 @@ from tqdm import tqdm
 from cumuliform import __version__
 from cumuliform.atomic import atomic_output, save_json
 from cumuliform.primitive.cache import cached_primitive
-from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.preview import save_growth_plot, save_strip
 from cumuliform.primitive.primitive_set import growth_curves
+from cumuliform.primitive.species import describe_primitive, species_names, species_params
 from cumuliform.scene import SceneError, list_presets, load_scene, preset_text
 
 
@@ -50,11 +50,8 @@ class _PhaseBars:
 
 
 def _primitive_command(args: argparse.Namespace) -> None:
-    defaults = PrimitiveParams()
     try:
-        params = PrimitiveParams(particles=args.particles or defaults.particles,
-                                 frames=args.frames or defaults.frames,
-                                 seed=defaults.seed if args.seed is None else args.seed)
+        params = species_params(args.species, args.particles, args.frames, args.seed)
     except ValueError as error:
         raise CommandError(str(error)) from None
     out = Path(args.out)
@@ -84,6 +81,8 @@ def _primitive_command(args: argparse.Namespace) -> None:
         "final_cloud_top_m": float(curves["cloud_top_m"][-1]),
         "final_cloud_base_m": float(curves["cloud_base_m"][-1]),
         "final_cloud_width_m": float(curves["cloud_width_m"][-1]),
+        "species": args.species,
+        **describe_primitive(primitive),
     }
     save_json(stats, out / "primitive_stats.json")
     if not args.quiet:
@@ -266,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Build the 3D cloud primitive set (paper Figure 2 by default: 16,401 particles, 154 frames), "
                     "cached in the user's cache directory, and write it with preview pictures to --out.")
     primitive.add_argument("--out", default="out/primitive", help="output directory (default: out/primitive)")
+    primitive.add_argument("--species", choices=species_names(),
+                           help="a cloud species simulated from its textbook sounding (default: paper Figure 2)")
     primitive.add_argument("--particles", type=_int_at_least(1), help="particles at the last frame (default 16401)")
     primitive.add_argument("--frames", type=_int_at_least(2), help="number of frames (default 154)")
     primitive.add_argument("--seed", type=_int_at_least(0), help="random seed (default 1)")

@@ -76,18 +76,25 @@ def save_strip(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> Path:
     half_width = float(np.nanmax(np.abs(final[:, 0]))) * 1.1
     top = float(np.nanmax(final[:, 2])) * 1.05
     extent = (-half_width, half_width, 0.0, top)
-    fig = Figure(figsize=(2.2 * len(frames), 3.2))
+    # A flat cloud (a humilis, an anvil) gets two rows of wider panels, so it is not a sliver.
+    rows = 1 if top >= 0.6 * 2 * half_width else 2
+    columns = -(-len(frames) // rows)
+    panel = 13.2 / columns
+    fig = Figure(figsize=(13.2, max(3.2, rows * (panel * top / (2 * half_width) + 1.0) + 0.6)))
+    spacing = float(primitive.params.get("spacing_m", 50.0))
+    pixels = (max(48, round(240 * top / (2 * half_width))), 240)  # square pixels
     for k, frame in enumerate(frames):
-        ax = fig.add_subplot(1, len(frames), k + 1)
-        spacing = float(primitive.params.get("spacing_m", 50.0))
-        ax.imshow(side_view(primitive, frame, extent, spacing_m=spacing), extent=(extent[0] / 1e3, extent[1] / 1e3,
+        ax = fig.add_subplot(rows, columns, k + 1)
+        ax.imshow(side_view(primitive, frame, extent, pixels, spacing), extent=(extent[0] / 1e3, extent[1] / 1e3,
                   extent[2] / 1e3, extent[3] / 1e3), aspect="equal", interpolation="bilinear")
         ax.set_title(f"frame {frame}\n{primitive.count(frame):,} particles", fontsize=9)
         ax.set_xlabel("x (km)", fontsize=8)
-        if k == 0:
+        if k % columns == 0:
             ax.set_ylabel("height (km)", fontsize=8)
         ax.tick_params(labelsize=7)
-    fig.suptitle("3D cloud primitive set (side view; white: cloud water, grey: clear rising air)", fontsize=10)
+    sounding = primitive.params.get("sounding", {}).get("name")
+    fig.suptitle("3D cloud primitive set (side view; white: cloud water, grey: clear rising air)"
+                 + (f"\nsounding: {sounding}" if sounding else ""), fontsize=10)
     return save_figure(fig, path, dpi=110)
 
 
