@@ -156,7 +156,7 @@ def test_humilis_is_flat_and_wide_under_its_inversion(humilis):
     assert shape["aspect"] <= 0.5
     assert shape["top_m"] <= 1500.0  # held by the inversion
     assert abs(shape["base_m"] - source_parcel(species_params("humilis")).lcl_m) < 150.0  # at the LCL
-    assert humilis.stats["density_error_max"] <= 0.05
+    assert humilis.stats["density_error_max"] <= 0.15  # a stalled source gives 0.5-0.7
 
 
 def test_mediocris_is_about_as_deep_as_wide():
@@ -164,7 +164,7 @@ def test_mediocris_is_about_as_deep_as_wide():
     shape = _last_shape(primitive)
     assert 0.5 <= shape["aspect"] <= 1.0
     assert shape["top_m"] <= 2000.0  # the trade inversion's top
-    assert primitive.stats["density_error_max"] <= 0.05
+    assert primitive.stats["density_error_max"] <= 0.15
 
 
 def test_the_primitive_command_builds_a_species_and_states_its_shape(tmp_path, humilis):

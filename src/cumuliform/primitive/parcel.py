@@ -71,7 +71,7 @@ class ParcelAscent:
 
     def summary(self) -> dict[str, float | None]:
         return {"lcl_m": self.lcl_m, "lfc_m": self.lfc_m, "lnb_m": self.lnb_m,
-                "cape_J_kg": round(self.cape_J_kg, 1), "cin_J_kg": round(self.cin_J_kg, 1)}
+                "cape_J_kg": round(self.cape_J_kg, 1), "cin_J_kg": round(self.cin_J_kg, 1) + 0.0}  # no -0.0
 
 
 def lift_parcel(sounding: Sounding, height_m: float, temperature_K: float, vapour: float,

@@ -112,7 +112,7 @@ def _congestus() -> Species:
         "and a stable layer at 4.5-5.5 km, near the 0 C level, the cap on which Johnson et al. (1999), "
         "J. Climate 12, 2397-2418, found tropical congestus tops to cluster; dry air aloft (knots ours).",
         _params(sounding, 80.0, 1.0, particles=20_000, frames=154, spacing_m=80.0,
-                source_radius_start_m=500.0, source_radius_m=1000.0),
+                source_radius_start_m=500.0, source_radius_m=1000.0, source_core_excess_K=1.0),
         aspect=(1.0, 2.0))
 
 
