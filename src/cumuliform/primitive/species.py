@@ -6,8 +6,10 @@ species below takes its sounding from a published case and its source (the warm 
 emits) and simulation size from what makes the solver reproduce the species' look; docs/reproduction.md
 section 1 gives the reasons and `tests/test_primitive_species.py` / `benchmarks/bench_species.py` the checks.
 
-A scene refers to a species by name: ``species_params("congestus")`` is its PrimitiveParams, cached like any
-other parameter set (``cache.cached_primitive``); ``dataclasses.replace`` changes its particles, frames or seed.
+A scene refers to a species by name: ``species_params("congestus", particles, frames, seed)`` is its
+PrimitiveParams (None for the default primitive; particles, frames and seed replaced where given), cached like
+any other parameter set (``cache.cached_primitive``). A new species is one builder function and one line in
+``_BUILDERS``.
 """
 
 from __future__ import annotations
@@ -74,9 +76,10 @@ def _humilis() -> Species:
         vapour_g_kg=(14.0, 13.6, 11.5, 5.0, 3.0))
     return Species(
         "humilis", "fair-weather cumulus: a flat base and a flat top under the inversion, much wider than deep",
-        "A well-mixed boundary layer (constant theta and vapour) to 1 km capped by an 8 K subsidence inversion "
-        "at 1.15-1.35 km and a dry, stable free troposphere above: the convective boundary layer of Stull (1988), "
-        "An Introduction to Boundary Layer Meteorology, ch. 11 (knots ours).",
+        "A well-mixed boundary layer (constant theta, nearly constant vapour) to 1 km, a shallow cloud layer to "
+        "1.3 km capped by an 8 K subsidence inversion at 1.3-1.5 km and a dry, stable free troposphere above: "
+        "the convective boundary layer of Stull (1988), An Introduction to Boundary Layer Meteorology, ch. 11 "
+        "(knots ours).",
         _params(sounding, 50.0, 0.5, particles=16_000, frames=154, spacing_m=50.0,
                 source_radius_start_m=500.0, source_radius_m=850.0, source_core_excess_K=0.5),
         aspect=(0.0, 0.5))
