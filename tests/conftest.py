@@ -17,9 +17,21 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.openvdb)
 
 
+@pytest.fixture(scope="session")
+def _session_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
 @pytest.fixture(autouse=True)
-def _private_cache(tmp_path, monkeypatch):
-    """Tests never touch the user's real cache directory."""
+def _private_cache(_session_cache, monkeypatch):
+    """Tests never touch the user's real cache directory; they share one of their own, so each primitive (the
+    species' take tens of seconds) is simulated once per test session."""
+    monkeypatch.setenv("CUMULIFORM_CACHE_DIR", str(_session_cache))
+
+
+@pytest.fixture
+def empty_cache(tmp_path, monkeypatch):
+    """A cache of this test's own, for tests of the cache itself."""
     monkeypatch.setenv("CUMULIFORM_CACHE_DIR", str(tmp_path / "cache"))
 
 
@@ -38,5 +50,7 @@ def cached_default_primitive(default_primitive_set):
     from cumuliform.primitive.fileformat import write_primitive
     from cumuliform.primitive.params import PrimitiveParams
 
-    write_primitive(cache_path(PrimitiveParams()), default_primitive_set)
+    path = cache_path(PrimitiveParams())
+    if not path.exists():
+        write_primitive(path, default_primitive_set)
     return default_primitive_set

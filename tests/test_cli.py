@@ -11,7 +11,7 @@ from cumuliform.cli import main
 from cumuliform.primitive.fileformat import read_primitive
 
 
-def test_primitive_command_writes_the_set_pictures_and_stats(tmp_path):
+def test_primitive_command_writes_the_set_pictures_and_stats(tmp_path, empty_cache):
     out = tmp_path / "prim"
     assert main(["primitive", "--out", str(out), "--particles", "800", "--frames", "20", "--quiet"]) == 0
     primitive = read_primitive(out / "primitive.cfprim")

@@ -108,7 +108,7 @@ def test_default_primitive_compressibility_is_bounded(default_primitive_set):
     assert stats["steps"] >= 154
 
 
-def test_cache_builds_once_and_rebuilds_a_damaged_file():
+def test_cache_builds_once_and_rebuilds_a_damaged_file(empty_cache):
     params = PrimitiveParams(particles=300, frames=6)
     first, path, built = cached_primitive(params)
     assert built and path == cache_path(params) and path.exists()

@@ -7,7 +7,6 @@ computed in any order or in parallel.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,6 +19,7 @@ from cumuliform.mapping import CloudMapper, Genealogy, PrimitiveFrames, Primitiv
 from cumuliform.primitive.cache import cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import PrimitiveSet
+from cumuliform.primitive.species import species_params
 from cumuliform.scene import Scene
 
 Phase = Callable[[str, int, int], None]
@@ -99,12 +99,14 @@ class HybridSimulation:
         return int(self.record.nbytes + self.genealogy.nbytes + frames)
 
     def mapped_particle_spacing(self) -> float:
-        """The typical distance between neighbouring cloud particles: the median over the copies of their
-        primitive's spacing times their size R (copies scale their primitive by R)."""
+        """The typical distance between neighbouring cloud particles: the median over a species' copies of their
+        primitive's spacing times their size R (copies scale their primitive by R), for the coarsest species (a
+        grid finer than a species' particles would speckle its clouds)."""
         g = self.genealogy
+        spacing = self.mapper.library.spacing(g.species) * g.size
         if not g.size.size:
             return float(self.mapper.library.spacing(np.zeros(1, np.int8))[0])
-        return float(np.median(g.size * self.mapper.library.spacing(g.species)))
+        return max(float(np.median(spacing[g.species == k])) for k in np.unique(g.species))
 
     def max_cloud_water(self) -> float:
         """The primitives' largest cloud water (kg/kg): the most a voxel may hold where copies overlap."""
@@ -137,9 +139,7 @@ def species_parameters(scene: Scene, name: str) -> PrimitiveParams:
     "figure2", else the species library's (with the scene's [primitive] seed)."""
     if name == "figure2":
         return scene.primitive
-    from cumuliform.primitive.species import species_params
-
-    return dataclasses.replace(species_params(name), seed=scene.primitive.seed)
+    return species_params(name, seed=scene.primitive.seed)
 
 
 def _phase(progress: Phase | None, name: str) -> Callable[..., None] | None:

@@ -28,6 +28,7 @@ from cumuliform.cloudstep import CloudStep, StepBuffers
 from cumuliform.declare import Declared, key, rule
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import CLOUDY, PrimitiveSet
+from cumuliform.primitive.species import species_names
 from cumuliform.wind import WindProfile
 
 MAX_SIZE_SCALE = 100.0
@@ -40,8 +41,8 @@ MAX_WINDOW_STEPS = 1_000_000
 """Longest selection window or level delay, in steps (a scene has at most 100,000 steps)."""
 
 
-SPECIES_NAMES = Literal["figure2", "humilis", "mediocris", "congestus", "cumulonimbus"]
-"""The primitives a scene may name (cumuliform.primitive.species, and the paper's Figure 2 primitive)."""
+SPECIES_NAMES = Literal[("figure2", *species_names())]  # type: ignore[valid-type]
+"""The primitives a scene may name: the paper's Figure 2 primitive, and the library of cumuliform.primitive.species."""
 
 
 @dataclass(frozen=True)
