@@ -139,6 +139,33 @@ def _simulate_command(args: argparse.Namespace) -> None:
         print(f"wrote {out / 'stats.json'}, {out / 'density_map.png'}, {out / 'counts.png'}")
 
 
+def _preview_command(args: argparse.Namespace) -> None:
+    try:
+        from cumuliform.preview.server import bind, create_app, serve
+    except ImportError as error:
+        raise CommandError(f"the preview needs a web server ({error.name} is missing): pip install starlette "
+                           "uvicorn") from None
+    from cumuliform.preview.session import PreviewSession, new_workdir
+
+    with new_workdir() as workdir:
+        with _PhaseBars(False) as progress:
+            try:
+                session = PreviewSession.open(args.scene, Path(workdir), preview_width=args.size, progress=progress)
+            except SceneError as error:
+                raise CommandError(str(error)) from None
+            except ValueError as error:  # what the simulation refuses (MappingError)
+                raise CommandError(f"{args.scene}: {error}") from None
+        try:
+            sock = bind(args.host, args.port)
+        except OSError as error:
+            raise CommandError(f"--host {args.host} --port {args.port}: cannot listen there "
+                               f"({error.strerror or error})") from None
+        session.frame(session.scene.steps)  # the kernels and the grid warm before the page asks
+        host, port = sock.getsockname()[:2]
+        print(f"cumuliform preview of {session.scene.name}: http://{host}:{port}/  (Ctrl-C stops it)", flush=True)
+        serve(create_app(session, out_default=args.out), sock, open_browser=not args.no_browser)
+
+
 _FLAG_OF_KEY = {"width": "--resolution", "height": "--resolution", "every_steps": "--every",
                 "start_step": "--frames", "end_step": "--frames", "view": "--view", "shading": "--shading",
                 "renderer": "--renderer", "mitsuba_spp": "--spp"}
@@ -348,6 +375,23 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--threads-per-worker", type=_int_at_least(1), metavar="N",
                      help="Numba threads per Dask worker (default: the cores divided among local workers; on an "
                           "existing cluster, each worker's cores)")
+    preview = commands.add_parser(
+        "preview", help="tune a scene in the browser: sliders, a timeline and a painted map, live",
+        description="Start a local web page that shows the scene's density map (paint on it, or load a picture), "
+                    "its counts over the steps and the rendered frame of any step, with sliders for the keys that "
+                    "shape it; each change rebuilds only what it invalidates. Save the scene as TOML, or render the "
+                    "animation with 'cumuliform run', from the page (docs/preview.md).")
+    preview.add_argument("scene", metavar="PRESET_OR_FILE", nargs="?", default="fig7a",
+                         help="a preset name or a .toml file (default: fig7a)")
+    preview.add_argument("--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1, this "
+                                                             "machine only)")
+    preview.add_argument("--port", type=_int_at_least(0), default=0, help="port (default: a free one, printed)")
+    preview.add_argument("--no-browser", action="store_true", help="do not open the page in a browser")
+    preview.add_argument("--size", type=_int_at_least(16), default=480, metavar="PIXELS",
+                         help="longest side of the preview picture (default: 480)")
+    preview.add_argument("--out", metavar="DIR", help="output folder the page offers for 'Render animation' "
+                                                      "(default: out/NAME)")
+    preview.set_defaults(handler=_preview_command)
     return parser
 
 

@@ -1,0 +1,1 @@
+"""Tune a scene in the browser: ``cumuliform preview [PRESET_OR_FILE]`` (docs/preview.md)."""
