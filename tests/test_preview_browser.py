@@ -2,11 +2,14 @@
 a painted map, a bad value and a save, each checked on screenshots of the page's regions."""
 
 import io
+import json
 import os
 import re
 import shutil
 import subprocess
 import sys
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -157,4 +160,14 @@ def test_tune_scrub_paint_refuse_and_save_in_chromium(server, tmp_path):
         assert scene_to_toml(scene) == target.read_text()
         assert not errors
         browser.close()
+
+    # what another site could send: a POST without the page's header, a request naming another host
+    refused = urllib.request.Request(server + "api/save", data=json.dumps({"path": str(tmp_path / "x.toml")}).encode(),
+                                     headers={"Content-Type": "text/plain"})
+    with pytest.raises(urllib.error.HTTPError) as answer:
+        urllib.request.urlopen(refused)
+    assert answer.value.code == 403 and not (tmp_path / "x.toml").exists()
+    with pytest.raises(urllib.error.HTTPError) as answer:
+        urllib.request.urlopen(urllib.request.Request(server + "api/state", headers={"Host": "evil.example"}))
+    assert answer.value.code == 400
 

@@ -163,7 +163,7 @@ def _preview_command(args: argparse.Namespace) -> None:
         session.frame(session.scene.steps)  # the kernels and the grid warm before the page asks
         host, port = sock.getsockname()[:2]
         print(f"cumuliform preview of {session.scene.name}: http://{host}:{port}/  (Ctrl-C stops it)", flush=True)
-        serve(create_app(session, out_default=args.out), sock, open_browser=not args.no_browser)
+        serve(create_app(session, out_default=args.out, host=args.host), sock, open_browser=not args.no_browser)
 
 
 _FLAG_OF_KEY = {"width": "--resolution", "height": "--resolution", "every_steps": "--every",

@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 from starlette.applications import Starlette
+from starlette.middleware import Middleware
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import FileResponse, JSONResponse, Response
@@ -48,6 +50,8 @@ from cumuliform.preview.session import PreviewSession, SessionError
 __all__ = ["bind", "create_app", "serve"]
 
 STATIC = Path(__file__).parent / "static"
+PAGE_HEADER = "X-Cumuliform-Preview"
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1", "[::1]")
 MAX_UPLOAD_BYTES = 256 * 2**20
 """Largest map or picture the page may send (an 8192 x 8192 float32 map)."""
 
@@ -59,8 +63,15 @@ class _Refused(Exception):
 
 
 def _api(handler: Callable[[Request], Awaitable[Any]]) -> Callable[[Request], Awaitable[Response]]:
-    """JSON for what a handler returns; a refused request's one line with 400, anything else's with 500."""
+    """JSON for what a handler returns; a refused request's one line with 400, anything else's with 500.
+
+    A POST must carry the page's ``X-Cumuliform-Preview`` header: another site open in the same browser cannot
+    send one without the server's consent (a CORS preflight this server never grants), so it cannot make the
+    preview save files or start runs."""
     async def endpoint(request: Request) -> Response:
+        if request.method == "POST" and request.headers.get(PAGE_HEADER) != "1":
+            return JSONResponse({"error": f"refused: a POST needs the page's {PAGE_HEADER} header"},
+                                status_code=403)
         try:
             result = await handler(request)
         except (SessionError, _Refused) as error:
@@ -97,9 +108,11 @@ def _int_param(request: Request, name: str) -> int:
         raise _Refused(f"{name}={text!r}: expected a whole number") from None
 
 
-def create_app(session: PreviewSession, controls: tuple[Control, ...] = CONTROLS,
-               out_default: str | None = None) -> Starlette:
-    """The app for one session; ``controls``: the keys the page shows; ``out_default``: the render folder offered."""
+def create_app(session: PreviewSession, controls: tuple[Control, ...] = CONTROLS, out_default: str | None = None,
+               host: str = "127.0.0.1") -> Starlette:
+    """The app for one session; ``controls``: the keys the page shows; ``out_default``: the render folder offered;
+    ``host``: the address served. On a loopback address only requests naming it are answered (a page from another
+    site that resolves its own name to 127.0.0.1, DNS rebinding, gets 400)."""
     specs = control_specs(controls)
     jobs: dict[str, RenderJob] = {}
     render_lock = threading.Lock()
@@ -212,7 +225,9 @@ def create_app(session: PreviewSession, controls: tuple[Control, ...] = CONTROLS
         Route("/api/render/files/{name}", _api(render_file)),
         Mount("/static", StaticFiles(directory=STATIC)),
     ]
-    return Starlette(routes=routes, lifespan=lifespan)
+    hosts = list(LOOPBACK_NAMES) if host in LOOPBACK_NAMES else ["*"]
+    return Starlette(routes=routes, lifespan=lifespan,
+                     middleware=[Middleware(TrustedHostMiddleware, allowed_hosts=hosts)])
 
 
 def bind(host: str, port: int) -> socket.socket:

@@ -88,8 +88,9 @@ class SessionError(ValueError):
 
 
 def preview_size(width: int, height: int, longest: int = PREVIEW_WIDTH) -> tuple[int, int]:
-    """The preview picture's (width, height): the scene's aspect, its longest side ``longest`` (at least 16)."""
-    scale = longest / max(width, height)
+    """The preview picture's (width, height): the scene's aspect, its longest side ``longest`` or the scene's own
+    if that is smaller (a preview never has more pixels than the animation), each side at least 16."""
+    scale = min(1.0, longest / max(width, height))
     return max(16, round(width * scale)), max(16, round(height * scale))
 
 

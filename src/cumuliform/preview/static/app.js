@@ -31,8 +31,15 @@ async function api(path, options = {}) {
   return response;
 }
 
+// Every POST carries this header: the server refuses POSTs without it (another site cannot send it).
+const PAGE_HEADER = { "X-Cumuliform-Preview": "1" };
+
+function post(path, body, type) {
+  return api(path, { method: "POST", headers: { ...PAGE_HEADER, "Content-Type": type }, body });
+}
+
 function postJSON(path, body) {
-  return api(path, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+  return post(path, JSON.stringify(body), "application/json");
 }
 
 function note(kind) {
@@ -60,11 +67,12 @@ async function pump() {
       } else if (work.map) {
         const { nx, ny, values } = work.map;
         work.map = null;
-        result = await api(`/api/map?nx=${nx}&ny=${ny}`, { method: "POST", body: values });
+        result = await post(`/api/map?nx=${nx}&ny=${ny}`, values, "application/octet-stream");
       } else if (work.picture) {
         const file = work.picture;
         work.picture = null;
-        result = await api(`/api/map/picture?name=${encodeURIComponent(file.name)}`, { method: "POST", body: file });
+        result = await post(`/api/map/picture?name=${encodeURIComponent(file.name)}`, file,
+                            file.type || "application/octet-stream");
       } else if (work.reset) {
         work.reset = false;
         result = await postJSON("/api/map/reset", {});
