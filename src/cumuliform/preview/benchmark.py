@@ -5,7 +5,8 @@ through ``--repeat`` changes of each kind, each to a value not shown before (so 
 prints one JSON object: for each kind, the time from the page's event to the new picture on screen (median and
 worst, milliseconds) and the stages the server rebuilt with their median seconds. The reference, measured in the
 same run in this process: one frame of the scene's last step at the preview's size computed directly (step,
-splat, render, tone map), the floor a page answer cannot beat. ``--screenshot PATH`` also saves the page.
+splat, render, tone map), the floor a page answer cannot beat. ``--screenshot PATH`` also saves the page as loaded
+(docs/images/preview.png).
 """
 
 from __future__ import annotations
@@ -103,6 +104,9 @@ def measure(scene_name: str, repeat: int, size: int, screenshot: str | None) -> 
             page.goto(url)
             page.wait_for_function("window.cumuliformPreview.latencies.length >= 1", timeout=120_000)
             state = page.evaluate("window.cumuliformPreview.state")
+            if screenshot:  # the scene as loaded, with its counts plot
+                page.wait_for_function("document.getElementById('counts').naturalWidth > 0", timeout=60_000)
+                page.screenshot(path=screenshot)
             results: dict[str, list[dict[str, Any]]] = {}
             for count, (kind, control, value) in enumerate(_changes(repeat, state["steps"],
                                                                     state["first_condensation_step"]), start=2):
@@ -116,11 +120,6 @@ def measure(scene_name: str, repeat: int, size: int, screenshot: str | None) -> 
                                   [control, value[0] if isinstance(value, list) else value])
                 page.wait_for_function(f"window.cumuliformPreview.latencies.length >= {count}", timeout=60_000)
                 results.setdefault(kind, []).append(page.evaluate("window.cumuliformPreview.latencies.at(-1)"))
-            if screenshot:
-                page.evaluate("() => { const s = document.getElementById('step'); s.value = s.max; "
-                              "s.dispatchEvent(new Event('input')); }")
-                page.wait_for_timeout(1500)
-                page.screenshot(path=screenshot)
             browser.close()
     finally:
         process.terminate()

@@ -92,6 +92,7 @@ async function pump() {
       work.frame = false;
       Object.assign(rebuilt, await showFrame(currentStep()));
       record(asked, rebuilt, false);
+      refreshCounts();
       asked = null;
       rebuilt = {};
     }
@@ -159,7 +160,12 @@ function showState(state) {
     + `-${animation[animation.length - 1]})`;
   drawTimeline();
   if (state.map_version !== mapVersion) loadMap(state.map_version);
-  if (state.counts_version !== countsVersion) loadCounts(state.counts_version);
+}
+
+// The counts plot (half a second of matplotlib on the server) is asked for once the frame is on screen.
+function refreshCounts() {
+  const version = preview.state.counts_version;
+  if (version !== countsVersion) loadCounts(version).catch((error) => showError(error.message));
 }
 
 function showError(text) {
