@@ -47,6 +47,7 @@ from PIL import Image
 from cumuliform._threading import KERNEL_LOCK
 from cumuliform.atmosphere import simulate as simulate_atmosphere
 from cumuliform.atomic import atomic_output
+from cumuliform.cloudstep import StepBuffers
 from cumuliform.declare import keys_of
 from cumuliform.frames import simulation_grid
 from cumuliform.hybrid import ATMOSPHERE_STREAM, MAPPING_STREAM, HybridSimulation
@@ -56,7 +57,6 @@ from cumuliform.primitive.cache import cached_primitive
 from cumuliform.render import tonemap
 from cumuliform.render.params import RenderParams
 from cumuliform.render.registry import RENDERERS
-from cumuliform.render.tonemap import DEFAULT_EXPOSURE
 from cumuliform.report import save_counts_plot
 from cumuliform.scene import Scene, SceneError, load_scene, parse_scene, preset_names, preset_path, preset_text
 from cumuliform.scene._toml import toml_key, toml_value
@@ -154,6 +154,7 @@ class PreviewSession:
         self._last_picture: str | None = None
         self._counts: tuple[int, bytes] | None = None
         self._counts_lock = threading.Lock()
+        self._buffers: tuple[CloudMapper, StepBuffers] | None = None
         self.scene = parse_scene(text, file=file, name=name, source=source)
         with KERNEL_LOCK:
             self.sim = self._simulation(self.scene)
@@ -187,11 +188,9 @@ class PreviewSession:
             lambda: build_genealogy(scene.mapping, record, frames, density, scene.atmosphere.cell_size_m,
                                     seed=np.random.SeedSequence(seeds.entropy,
                                                                 spawn_key=(MAPPING_STREAM, scene.mapping.seed))))
-        previous = getattr(self, "sim", None)
-        if previous is not None and previous.genealogy is genealogy:
-            previous.scene = scene
-            return previous
-        self._buffers = None
+        previous: HybridSimulation | None = getattr(self, "sim", None)
+        if previous is not None and previous.genealogy is genealogy:  # the steps' particles stay as they were
+            return dataclasses.replace(previous, scene=scene)
         return HybridSimulation(scene, density, primitive, record, genealogy,
                                 CloudMapper(genealogy, record, frames), {})
 
@@ -301,10 +300,10 @@ class PreviewSession:
                 if cached in self._frames:
                     self._frames.move_to_end(cached)
                     return self._frames[cached], stages.take_rebuilt()
-                if self._buffers is None:
-                    self._buffers = sim.step_buffers()
+                if self._buffers is None or self._buffers[0] is not sim.mapper:
+                    self._buffers = (sim.mapper, sim.step_buffers())
                 density = stages.get("splat", (stages.version("grid"), step), lambda: step_density(
-                    sim.step(step, self._buffers), grid, numba.get_num_threads(), workspace, out,
+                    sim.step(step, self._buffers[1]), grid, numba.get_num_threads(), workspace, out,
                     ceiling=sim.max_cloud_water()).density)
                 hdr = stages.get("render", (stages.version("splat"), hdr_inputs), lambda: RENDERERS["builtin"].render(
                     density, grid, params.camera(grid), params.lights(), params, numba.get_num_threads(), step))
