@@ -40,7 +40,8 @@ def test_staged_simulation_is_hybrid_build_to_the_byte(session):
 @pytest.mark.parametrize("table, key, value, rebuilt", [
     ("render", "exposure", 3.0, {"tone map"}),
     ("render", "sun_elevation_deg", 20.0, {"render", "tone map"}),
-    ("render", "view", "above", {"render", "tone map"}),
+    ("camera", "view", "above", {"render", "tone map"}),
+    ("wind", "shear_per_km", 3.0, {"vapour", "genealogy", "grid", "splat", "render", "tone map"}),
     ("mapping", "selection_ratio", [0.25, 0.6], {"genealogy"} | FRAME_STAGES),
     ("map", "sigma", 0.3, {"density map", "vapour", "genealogy"} | FRAME_STAGES),
     ("scene", "seed", 4, {"density map", "vapour", "genealogy"} | FRAME_STAGES),
@@ -96,7 +97,7 @@ def test_a_refusal_of_the_simulation_is_one_line_too(session, monkeypatch):
     def refuse(*args, **kwargs):
         raise MappingError("the genealogy would pass 400,000,000 cloud particles")
 
-    monkeypatch.setattr(module, "build_genealogy", refuse)
+    monkeypatch.setattr(module, "map_copies", refuse)
     state = session.apply([("mapping", "selection_ratio", [0.9])])
     assert state["error"] == f"{TINY}: the genealogy would pass 400,000,000 cloud particles"
     assert session.scene.mapping.selection_ratio == (0.3, 0.6)
@@ -148,15 +149,16 @@ def test_controls_come_from_the_declarations():
     assert len(specs) == len(CONTROLS)
     beta = specs["map.beta"]
     assert (beta["kind"], beta["min"], beta["max"], beta["slider"]) == ("float", 0.0, 5.0, [0.0, 5.0])
-    assert specs["render.view"]["choices"] == ["side", "above", "below"]
+    assert specs["camera.view"]["choices"] == ["side", "above", "below", "ground", "aerial", "custom"]
+    assert specs["mapping.species"]["kind"] == "choices" and "congestus" in specs["mapping.species"]["choices"]
     assert specs["mapping.selection_ratio"]["kind"] == "floats" and specs["mapping.selection_ratio"]["item"] == "float"
     assert specs["scene.seed"]["slider"] == [0, 999] and specs["scene.seed"]["max"] is None
     assert specs["map.resolution"]["slider"] is None  # a pair: typed as "NXxNY"
-    # a new key is one more line: wind appears with the range and words of its declaration
-    wind = control_specs((Control("atmosphere", "wind_u_m_s"),))[0]
+    # a new key is one more line: it appears with the range and words of its declaration
+    wind = control_specs((Control("wind", "speed_m_s"),))[0]
     assert wind["unit"] == "m/s" and wind["slider"] == [wind["min"], wind["max"]] and "wind" in wind["doc"].lower()
-    with pytest.raises(KeyError, match=r"\[atmosphere\] wind_speed: no such scene key"):
-        Control("atmosphere", "wind_speed").spec()
+    with pytest.raises(KeyError, match=r"\[wind\] wind_speed: no such scene key"):
+        Control("wind", "wind_speed").spec()
 
 
 @pytest.mark.slow
@@ -175,7 +177,7 @@ def test_render_animation_runs_cumuliform_run_and_reports_progress(session, tmp_
     assert set(status["files"]) == {"animation.mp4", "animation.gif", "contact_sheet.png"}
     assert load_scene(scene_file) == scene
     # the same folder for another scene: refused before its scene.toml is touched, unless overwrite
-    session.apply([("render", "view", "above")])
+    session.apply([("camera", "view", "above")])
     with pytest.raises(SessionError, match="holds the output of another run"):
         session.save_for_run(out)
     assert load_scene(scene_file) == scene

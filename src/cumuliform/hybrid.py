@@ -45,36 +45,22 @@ class HybridSimulation:
               progress: Phase | None = None) -> "HybridSimulation":
         """Run the cheap forward pass of ``scene``. ``primitive``: a primitive set to use instead of the scene's
         cached "figure2" one (its frame dt must equal the atmosphere's dt: the two clocks share it); the other
-        species come from the cache (simulated on first use)."""
+        species come from the cache (simulated on first use). The stages (``load_primitives``, ``raise_vapour``,
+        ``map_copies``) can be run apart, e.g. to redo only what a change invalidates."""
         timings: dict[str, float] = {}
         started = time.perf_counter()
         density = scene.density_map()
         timings["density_map"] = time.perf_counter() - started
-
         started = time.perf_counter()
-        primitives = tuple(primitive if name == "figure2" and primitive is not None else
-                           cached_primitive(species_parameters(scene, name), _phase(progress, "primitive"))[0]
-                           for name in scene.mapping.species)
-        for name, each in zip(scene.mapping.species, primitives):
-            if abs(each.frame_dt_s - scene.atmosphere.dt_s) > 1e-9:
-                raise ValueError(f"the {name} primitive's frame dt ({each.frame_dt_s} s) differs from the "
-                                 f"atmosphere's dt_s ({scene.atmosphere.dt_s} s): the paper's two clocks share one dt")
-        frames = PrimitiveLibrary([PrimitiveFrames.from_primitive(each) for each in primitives])
+        primitives, library = load_primitives(scene, primitive, progress)
         timings["primitive"] = time.perf_counter() - started
-
         started = time.perf_counter()
-        seeds = np.random.SeedSequence(scene.seed)
-        record = simulate(scene.atmosphere, density, scene.steps,
-                          np.random.SeedSequence(seeds.entropy, spawn_key=(ATMOSPHERE_STREAM,)), wind=scene.wind)
+        record = raise_vapour(scene, density)
         timings["atmosphere"] = time.perf_counter() - started
-
         started = time.perf_counter()
-        genealogy = build_genealogy(scene.mapping, record, frames, density, scene.atmosphere.cell_size_m,
-                                    _phase(progress, "genealogy"),
-                                    seed=np.random.SeedSequence(seeds.entropy,
-                                                                spawn_key=(MAPPING_STREAM, scene.mapping.seed)))
+        genealogy = map_copies(scene, record, library, density, progress)
         timings["genealogy"] = time.perf_counter() - started
-        return cls(scene, density, primitives, record, genealogy, CloudMapper(genealogy, record, frames), timings)
+        return cls(scene, density, primitives, record, genealogy, CloudMapper(genealogy, record, library), timings)
 
     @property
     def steps(self) -> int:
@@ -132,6 +118,36 @@ class HybridSimulation:
         return {"condensation_particles": self.record.n_condensed, "vapour_particles": self.record.n_vapour,
                 "cloud_particles_per_level": g.cloud_counts, "copies_per_level": g.copy_counts,
                 "max_level": g.max_level_reached}
+
+
+def load_primitives(scene: Scene, primitive: PrimitiveSet | None = None,
+                    progress: Phase | None = None) -> tuple[tuple[PrimitiveSet, ...], PrimitiveLibrary]:
+    """The primitive of every species of the scene (``primitive``: the "figure2" one, if given), from the cache, and
+    the library the mapping plays them from."""
+    primitives = tuple(primitive if name == "figure2" and primitive is not None else
+                       cached_primitive(species_parameters(scene, name), _phase(progress, "primitive"))[0]
+                       for name in scene.mapping.species)
+    for name, each in zip(scene.mapping.species, primitives):
+        if abs(each.frame_dt_s - scene.atmosphere.dt_s) > 1e-9:
+            raise ValueError(f"the {name} primitive's frame dt ({each.frame_dt_s} s) differs from the "
+                             f"atmosphere's dt_s ({scene.atmosphere.dt_s} s): the paper's two clocks share one dt")
+    return primitives, PrimitiveLibrary([PrimitiveFrames.from_primitive(each) for each in primitives])
+
+
+def raise_vapour(scene: Scene, density: np.ndarray) -> VapourRecord:
+    """The vapour particles' rise (eq. 3-9) on the scene's own random stream."""
+    seeds = np.random.SeedSequence(scene.seed)
+    return simulate(scene.atmosphere, density, scene.steps,
+                    np.random.SeedSequence(seeds.entropy, spawn_key=(ATMOSPHERE_STREAM,)), wind=scene.wind)
+
+
+def map_copies(scene: Scene, record: VapourRecord, library: PrimitiveLibrary, density: np.ndarray,
+               progress: Phase | None = None) -> Genealogy:
+    """The genealogy of every copy (eq. 10-16) on the scene's own random stream."""
+    seeds = np.random.SeedSequence(scene.seed)
+    return build_genealogy(scene.mapping, record, library, density, scene.atmosphere.cell_size_m,
+                           _phase(progress, "genealogy"),
+                           seed=np.random.SeedSequence(seeds.entropy, spawn_key=(MAPPING_STREAM, scene.mapping.seed)))
 
 
 def species_parameters(scene: Scene, name: str) -> PrimitiveParams:

@@ -57,7 +57,8 @@ def direct_frame_s(scene_name: str, size: int, repeat: int) -> dict[str, float]:
         density = step_density(cloud, grid, threads, ceiling=sim.max_cloud_water()).density
         times["splat"] = time.perf_counter() - started
         started = time.perf_counter()
-        hdr = RENDERERS["builtin"].render(density, grid, params.camera(grid), params.lights(), params, threads, t)
+        camera = sim.scene.camera.camera(grid, params.width, params.height, t)
+        hdr = RENDERERS["builtin"].render(density, grid, camera, params.lights(), params, threads, t)
         times["render"] = time.perf_counter() - started
         started = time.perf_counter()
         tonemap(hdr, params.exposure)

@@ -7,7 +7,7 @@ a declaration cannot know: a narrower range for the slider where the key allows 
 (seeds up to any integer, exposure up to 1000), and whether that slider is logarithmic. The number box next to a
 slider still takes the key's whole range, and the scene loader checks whatever is typed.
 
-A new key (species, wind) appears in the page by adding one ``Control`` to ``CONTROLS``.
+A new key appears in the page by adding one ``Control`` to ``CONTROLS``.
 """
 
 from __future__ import annotations
@@ -73,10 +73,17 @@ CONTROLS: tuple[Control, ...] = (
     Control("mapping", "level_delay_steps", None, 200),
     Control("mapping", "window_steps", None, 200),
     Control("mapping", "size_scale", 0.1, 5.0),
+    Control("mapping", "species"),
+    Control("mapping", "species_thresholds"),
+    Control("mapping", "lifetime_s", None, 3600.0),
+    Control("wind", "speed_m_s", None, 30.0),
+    Control("wind", "direction_deg", 0.0, 360.0),
+    Control("wind", "shear_per_km", -10.0, 10.0),
     Control("render", "sun_elevation_deg"),
     Control("render", "sun_azimuth_deg", 0.0, 360.0),
     Control("render", "exposure", 0.1, 10.0, log=True),
-    Control("render", "view"),
+    Control("camera", "view"),
+    Control("render", "vapour"),
     Control("render", "shading"),
 )
 """The keys the page shows, in page order (grouped by table there)."""

@@ -45,15 +45,13 @@ import numpy as np
 from PIL import Image
 
 from cumuliform._threading import KERNEL_LOCK
-from cumuliform.atmosphere import simulate as simulate_atmosphere
 from cumuliform.atomic import atomic_output
 from cumuliform.cloudstep import StepBuffers
 from cumuliform.declare import keys_of
 from cumuliform.frames import simulation_grid
-from cumuliform.hybrid import ATMOSPHERE_STREAM, MAPPING_STREAM, HybridSimulation
-from cumuliform.mapping import CloudMapper, PrimitiveFrames, build_genealogy
+from cumuliform.hybrid import HybridSimulation, load_primitives, map_copies, raise_vapour
+from cumuliform.mapping import CloudMapper
 from cumuliform.outputs import MANIFEST_NAME
-from cumuliform.primitive.cache import cached_primitive
 from cumuliform.render import tonemap
 from cumuliform.render.params import RenderParams
 from cumuliform.render.registry import RENDERERS
@@ -177,28 +175,18 @@ class PreviewSession:
     def _simulation(self, scene: Scene) -> HybridSimulation:
         stages = self._stages
         density = stages.get("density map", (scene.map, scene.image_path()), scene.density_map)
-        primitive, frames = stages.get("primitive", scene.primitive, lambda: self._primitive(scene))
-        seeds = np.random.SeedSequence(scene.seed)
-        record = stages.get(
-            "vapour", (stages.version("density map"), scene.atmosphere, scene.seed, scene.steps),
-            lambda: simulate_atmosphere(scene.atmosphere, density, scene.steps,
-                                        np.random.SeedSequence(seeds.entropy, spawn_key=(ATMOSPHERE_STREAM,))))
-        genealogy = stages.get(
-            "genealogy", (stages.version("vapour"), stages.version("primitive"), scene.mapping),
-            lambda: build_genealogy(scene.mapping, record, frames, density, scene.atmosphere.cell_size_m,
-                                    seed=np.random.SeedSequence(seeds.entropy,
-                                                                spawn_key=(MAPPING_STREAM, scene.mapping.seed))))
+        primitives, library = stages.get("primitive", (scene.primitive, scene.mapping.species),
+                                         lambda: load_primitives(scene, progress=self._progress))
+        record = stages.get("vapour", (stages.version("density map"), scene.atmosphere, scene.wind, scene.seed,
+                                       scene.steps),
+                            lambda: raise_vapour(scene, density))
+        genealogy = stages.get("genealogy", (stages.version("vapour"), stages.version("primitive"), scene.mapping),
+                               lambda: map_copies(scene, record, library, density))
         previous: HybridSimulation | None = getattr(self, "sim", None)
         if previous is not None and previous.genealogy is genealogy:  # the steps' particles stay as they were
             return dataclasses.replace(previous, scene=scene)
-        return HybridSimulation(scene, density, primitive, record, genealogy,
-                                CloudMapper(genealogy, record, frames), {})
-
-    def _primitive(self, scene: Scene) -> tuple[Any, PrimitiveFrames]:
-        progress = self._progress
-        report = None if progress is None else (lambda done, total, *rest: progress("primitive", done, total))
-        primitive = cached_primitive(scene.primitive, report)[0]
-        return primitive, PrimitiveFrames.from_primitive(primitive)
+        return HybridSimulation(scene, density, primitives, record, genealogy,
+                                CloudMapper(genealogy, record, library), {})
 
     # --- changes from the page ---
 
@@ -296,7 +284,7 @@ class PreviewSession:
                 grid, workspace, out = stages.get(
                     "grid", (stages.version("genealogy"), tuple(sample_steps(steps)), params.max_voxels),
                     lambda: self._grid(sim, steps, params.max_voxels))
-                cached = (stages.version("grid"), hdr_inputs, params.exposure, step)
+                cached = (stages.version("grid"), hdr_inputs, self.scene.camera, params.exposure, step)
                 if cached in self._frames:
                     self._frames.move_to_end(cached)
                     return self._frames[cached], stages.take_rebuilt()
@@ -305,8 +293,10 @@ class PreviewSession:
                 density = stages.get("splat", (stages.version("grid"), step), lambda: step_density(
                     sim.step(step, self._buffers[1]), grid, numba.get_num_threads(), workspace, out,
                     ceiling=sim.max_cloud_water()).density)
-                hdr = stages.get("render", (stages.version("splat"), hdr_inputs), lambda: RENDERERS["builtin"].render(
-                    density, grid, params.camera(grid), params.lights(), params, numba.get_num_threads(), step))
+                camera = self.scene.camera
+                hdr = stages.get("render", (stages.version("splat"), hdr_inputs, camera), lambda: RENDERERS["builtin"].render(
+                    density, grid, camera.camera(grid, params.width, params.height, step), params.lights(), params,
+                    numba.get_num_threads(), step))
                 png = stages.get("tone map", (stages.version("render"), params.exposure),
                                  lambda: _png(tonemap(hdr, params.exposure)))
             self._frames[cached] = png

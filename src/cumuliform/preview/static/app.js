@@ -213,6 +213,19 @@ function makeField(spec, send) {
     select.addEventListener("change", () => send(select.value));
     return { element: select, set: (v) => { select.value = v; } };
   }
+  if (spec.kind === "choices") { // an array of choices: one box each, sent in the declared order
+    const wrap = el("span", { className: "choices" });
+    const boxes = spec.choices.map((choice) => {
+      const box = el("input", { type: "checkbox", value: choice });
+      const label = el("label", { textContent: choice });
+      label.prepend(box);
+      wrap.append(label);
+      return box;
+    });
+    boxes.forEach((b) => b.addEventListener("change", () => send(boxes.filter((x) => x.checked).map((x) => x.value))));
+    const set = (v) => { const on = new Set(Array.isArray(v) ? v : [v]); boxes.forEach((b) => { b.checked = on.has(b.value); }); };
+    return { element: wrap, set };
+  }
   if (spec.kind === "bool") {
     const box = el("input", { type: "checkbox" });
     box.addEventListener("change", () => send(box.checked));
