@@ -3,9 +3,7 @@ a painted map, a bad value and a save, each checked on screenshots of the page's
 
 import io
 import json
-import os
 import re
-import shutil
 import subprocess
 import sys
 import urllib.error
@@ -21,17 +19,9 @@ from cumuliform.scene.writing import scene_to_toml
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+from browser import launch, sync_playwright  # skips this module without Chromium
+
 TINY = str(Path(__file__).parent / "scenes" / "tiny.toml")
-
-if not Path(CHROMIUM).exists() or shutil.which("chromium") is None:
-    if os.environ.get("CI"):
-        raise RuntimeError("CI must have Chromium (Debian's chromium package; .ci/run installs it)")
-    pytest.skip("Chromium is not installed (apt-get install chromium)", allow_module_level=True)
-
-sync_playwright = pytest.importorskip("playwright.sync_api").sync_playwright
 
 
 @pytest.fixture
@@ -73,7 +63,7 @@ def wait_for_picture(page, count: int) -> dict:
 
 def test_tune_scrub_paint_refuse_and_save_in_chromium(server, tmp_path):
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        browser = launch(p)
         page = browser.new_page(viewport={"width": 1400, "height": 900})
         errors = []
         page.on("pageerror", lambda error: errors.append(str(error)))
