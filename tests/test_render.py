@@ -104,7 +104,7 @@ def test_transmittance_of_an_oblique_box_path_is_exact():
     camera = Camera((80.0, -300.0, 260.0), (80.0, 80.0, 280.0), (0.0, 0.0, 1.0), 45.0, 40, 30)
     sky = Sky(colour=(1.0, 1.0, 1.0), strength=1.0)
     image = render(density, grid, camera, None, sky, None,
-                   settings=RenderSettings(albedo=0.0, min_transmittance=0.0, step_voxels=0.7))
+                   settings=RenderSettings(albedo=0.0, min_transmittance=0.0, step_voxels=0.7, antialias=False))
     expected = np.exp(-0.05 * box_lengths(camera, lo, hi))
     assert expected.min() < 0.01 and expected.max() == 1.0
     np.testing.assert_allclose(image[..., 0], expected, rtol=1e-3, atol=1e-6)
@@ -251,11 +251,14 @@ def test_same_seed_same_bytes_other_seed_differs_and_threads_do_not_matter():
     a = render(*args, settings=RenderSettings(seed=3, threads=1))
     b = render(*args, settings=RenderSettings(seed=3, threads=2))
     c = render(*args, settings=RenderSettings(seed=4))
-    assert a.tobytes() == b.tobytes()
+    assert a.tobytes() == b.tobytes()  # path-traced multiple scattering and anti-aliasing included
     assert a.tobytes() != c.tobytes()
+    octaves = RenderSettings(ms_model="octaves")
+    a = render(*args, settings=octaves.replace(seed=3))
+    c = render(*args, settings=octaves.replace(seed=4))
     assert relative_rmse(c, a) < 0.02  # jitter only moves the step lattice
-    nojit = render(*args, settings=RenderSettings(jitter=False))
-    assert nojit.tobytes() == render(*args, settings=RenderSettings(jitter=False, seed=99)).tobytes()
+    nojit = render(*args, settings=octaves.replace(jitter=False))
+    assert nojit.tobytes() == render(*args, settings=octaves.replace(jitter=False, seed=99)).tobytes()
 
 
 @pytest.mark.parametrize("view", ["side", "above", "below"])
@@ -427,7 +430,7 @@ def test_supersampling_averages_sub_pixel_rays():
     d = blobs()
     grid = Grid((0, 0, 600), 20.0, d.shape)
     camera = Camera.view(grid, "side", 20, 16, density=d)
-    settings = RenderSettings(jitter=False)
+    settings = RenderSettings(jitter=False, antialias=False, ms_model="octaves")
     fine = render(d, grid, camera.with_size(40, 32), Sun(), Sky(), Ground(), settings=settings)
     coarse = render(d, grid, camera, Sun(), Sky(), Ground(), settings=settings.replace(supersample=2))
     np.testing.assert_allclose(coarse, fine.reshape(16, 2, 20, 2, 3).mean(axis=(1, 3)), rtol=1e-5, atol=1e-7)

@@ -424,8 +424,8 @@ def _hg(c, g):
 def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ,
            brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
            g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance):
-    """Radiance (r, g, b) along one unit-direction ray; ``u`` in [0, 1) offsets its step lattice; ``phase`` is a
-    scratch array of the octaves' phase values."""
+    """(r, g, b, transmittance through the grid) along one unit-direction ray; ``u`` in [0, 1) offsets its step
+    lattice; ``phase`` is a scratch array of the octaves' phase values."""
     nz, ny, nx = density.shape
     mz, my, mx = occ.shape
     lox = origin[0]
@@ -541,6 +541,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             t_lo = seg_end
             t_hi = seg_end + step
     # background: the ground where the ray meets it, else the sky
+    seen = trans
     if trans > 0.0:
         if t_ground < 1e300:
             gx = ox + t_ground * dx
@@ -554,7 +555,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             r += trans * sky_rad[0]
             g += trans * sky_rad[1]
             b += trans * sky_rad[2]
-    return r, g, b
+    return r, g, b, seen
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -562,8 +563,9 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                   cam_pos, forward, right, true_up, tan_half, width, height, supersample,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                   albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
-                  step, jitter, seed, min_transmittance, out):
-    """Ray-march every pixel; writes linear RGB radiance into ``out`` (height, width, 3) float32.
+                  step, jitter, seed, min_transmittance, pixels, out, alpha):
+    """Ray-march the pixels ``pixels`` (flat indices row * width + col); writes their linear RGB radiance into
+    ``out`` (height, width, 3) float32.
 
     Per segment of length dt with extinction sigma (sampled at its midpoint), the radiance gains
     ``T albedo J (1 - exp(-sigma dt))`` and ``T`` is multiplied by ``exp(-sigma dt)`` (exact for a constant source
@@ -574,16 +576,21 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
     Segments lie on a lattice of spacing ``step`` offset by a per-ray jitter in [0, 1) (0 without jitter), clipped
     to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly. Each pixel averages
     ``supersample`` x ``supersample`` rays through the centres of a regular grid of sub-pixels (a box filter).
+    ``alpha`` (height, width) float32 receives each pixel's opacity, 1 - transmittance through the grid (before
+    the ground or the sky), averaged like the radiance.
     """
     aspect = width / height
     n_oct = oct_a.shape[0]
     inv = 1.0 / (supersample * supersample)
-    for row in prange(height):
+    for p in prange(pixels.shape[0]):
         phase = np.empty(n_oct, dtype=np.float64)
-        for col in range(width):
+        row = pixels[p] // width
+        col = pixels[p] % width
+        if True:
             r = 0.0
             g = 0.0
             b = 0.0
+            a = 0.0
             for sub_y in range(supersample):
                 yv = (1.0 - 2.0 * (row + (sub_y + 0.5) / supersample) / height) * tan_half
                 for sub_x in range(supersample):
@@ -593,7 +600,7 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                     dz = forward[2] + xv * right[2] + yv * true_up[2]
                     norm = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
                     u = _hash01(seed, row * supersample + sub_y, col * supersample + sub_x) if jitter else 0.0
-                    rr, gg, bb = _trace(cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase,
+                    rr, gg, bb, tt = _trace(cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase,
                                         density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick,
                                         origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                                         albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k,
@@ -601,6 +608,8 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                     r += rr
                     g += gg
                     b += bb
+                    a += 1.0 - tt
             out[row, col, 0] = r * inv
             out[row, col, 1] = g * inv
             out[row, col, 2] = b * inv
+            alpha[row, col] = a * inv

@@ -70,9 +70,12 @@ def mitsuba_scene(
     seed: int = 0,
     sky: Sky | None = None,
     ground: Ground | None = None,
+    rr_depth: int | None = None,
 ) -> dict:
     """The Mitsuba scene dictionary (call after ``mitsuba.set_variant``). ``sky`` adds a constant environment
-    emitter and ``ground`` a diffuse plane at z = 0 (for final frames; the validation uses neither)."""
+    emitter and ``ground`` a diffuse plane at z = 0 (for final frames; the validation uses neither).
+    ``rr_depth``: the path depth from which Mitsuba plays Russian roulette; None: ``max_depth`` (no roulette,
+    which in dense media would trade bias-free paths for fireflies)."""
     import mitsuba as mi
 
     settings = settings or RenderSettings()
@@ -114,7 +117,8 @@ def mitsuba_scene(
         }
     return extras | {
         "type": "scene",
-        "integrator": {"type": "volpath", "max_depth": int(max_depth), "rr_depth": 1000},
+        "integrator": {"type": "volpath", "max_depth": int(max_depth),
+                       "rr_depth": int(max_depth if rr_depth is None else rr_depth)},
         "sensor": {
             "type": "perspective",
             "fov": camera.fov_deg,
@@ -153,12 +157,14 @@ def render_mitsuba(
     variant: str | None = None,
     sky: Sky | None = None,
     ground: Ground | None = None,
+    rr_depth: int | None = None,
 ) -> np.ndarray:
     """Linear RGB float32 (height, width, 3) rendered by Mitsuba 3 (see the module docstring)."""
     import mitsuba as mi
 
     mi.set_variant(variant or choose_variant())
-    scene = mi.load_dict(mitsuba_scene(density, grid, camera, sun, settings, max_depth, spp, seed, sky, ground))
+    scene = mi.load_dict(mitsuba_scene(density, grid, camera, sun, settings, max_depth, spp, seed, sky, ground,
+                                       rr_depth))
     image = mi.render(scene, spp=int(spp), seed=int(seed))
     return np.array(image, dtype=np.float32)[..., :3]
 

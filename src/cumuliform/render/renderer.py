@@ -36,14 +36,17 @@ from typing import Literal
 import numba
 import numpy as np
 
-from cumuliform.render import kernels
+from cumuliform.render import kernels, scatter
 from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun
 from cumuliform.validation import as_int, as_real, as_seed
 
-__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADINGS", "EXTINCTION_PER_QC"]
+__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADINGS", "MS_MODELS", "EXTINCTION_PER_QC"]
 
 SHADINGS = ("physical", "paper")
+MS_MODELS = ("path", "octaves")
+ANTIALIAS_SUPERSAMPLE = 4
+"""Rays per axis where ``antialias`` marches a pixel again (the 4 x 4 of the anti-aliasing goal)."""
 
 EXTINCTION_PER_QC = 100.0
 """Default extinction (1/m) per unit cloud-water mixing ratio (kg/kg): sigma_t = 100 q_c, so q_c = 0.5 g/kg gives
@@ -71,7 +74,23 @@ class RenderSettings:
     back_weight: float = 0.2
     """Weight w of the back lobe: p = (1 - w) HG(g_forward) + w HG(g_back); in [0, 1]."""
     multiple_scattering: bool = True
-    """Approximate multiple scattering by octaves; False: single scattering only (``octaves`` ignored)."""
+    """Add the sun's multiply scattered light (``ms_model``); False: single scattering only."""
+    ms_model: Literal["path", "octaves"] = "path"
+    """``"path"``: path-traced (``cumuliform.render.scatter``: within a few per cent of Mitsuba's multiple
+    scattering, docs/rendering.md); ``"octaves"``: the octave approximation (fast, about half as bright as a path
+    tracer on thick clouds)."""
+    ms_samples: int = 128
+    """``"path"``: paths per multiple-scattering cell (1..65536), fewer where ``ms_paths`` runs out; the noise
+    falls as 1/sqrt(samples)."""
+    ms_paths: int = 200_000
+    """``"path"``: the most paths per image (>= 1): a time budget (about a second here for a frame of thick
+    clouds). Cells with cloud share it; each gets min(ms_samples, ms_paths // cells with cloud), at least one."""
+    ms_pixels: int = 20000
+    """``"path"``: the most multiple-scattering cells per image (>= 1): larger images trace one cell per block of
+    n x n pixels, n the smallest that fits, and interpolate (multiply scattered light is smooth)."""
+    ms_filter: float = 1.0
+    """``"path"``: standard deviation (cells) of a Gaussian that smooths the multiple scattering per unit opacity
+    (0: none; 0..8)."""
     octaves: int = 8
     """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
     tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
@@ -89,7 +108,12 @@ class RenderSettings:
     """Camera-ray step, in voxels (0.05..4)."""
     supersample: int = 1
     """Each pixel averages supersample^2 rays on a regular sub-pixel grid (a box filter, like Mitsuba's ``box``
-    pixel filter); 1: one ray through the pixel centre. 1..8."""
+    pixel filter); 1: one ray through the pixel centre, plus ``antialias``. 1..8."""
+    antialias: bool = True
+    """With supersample 1: march the pixels that differ most from a neighbour again with 4 x 4 rays (adaptive
+    supersampling of silhouettes and shadow edges)."""
+    antialias_budget: float = 0.5
+    """Extra rays of ``antialias``, as a fraction of one ray per pixel (0..8): 0.5 costs at most 1.5x."""
     jitter: bool = True
     """Offset each pixel's step lattice by a hashed random fraction of a step (no banding; deterministic)."""
     seed: int = 0
@@ -109,6 +133,12 @@ class RenderSettings:
         if not isinstance(self.multiple_scattering, (bool, np.bool_)):
             raise ValueError(f"settings.multiple_scattering must be a bool, got {self.multiple_scattering!r}")
         s(self, "multiple_scattering", bool(self.multiple_scattering))
+        if self.ms_model not in MS_MODELS:
+            raise ValueError(f"settings.ms_model must be one of {MS_MODELS}, got {self.ms_model!r}")
+        s(self, "ms_samples", as_int("settings.ms_samples", self.ms_samples, 1, 65536))
+        s(self, "ms_pixels", as_int("settings.ms_pixels", self.ms_pixels, 1))
+        s(self, "ms_paths", as_int("settings.ms_paths", self.ms_paths, 1))
+        s(self, "ms_filter", as_real("settings.ms_filter", self.ms_filter, 0.0, 8.0))
         s(self, "octaves", as_int("settings.octaves", self.octaves, 1, 16))
         s(self, "octave_scattering", as_real("settings.octave_scattering", self.octave_scattering, 1e-6, 1.0))
         s(self, "octave_extinction", as_real("settings.octave_extinction", self.octave_extinction, 1e-6, 1.0))
@@ -116,6 +146,10 @@ class RenderSettings:
         s(self, "ambient_attenuation", as_real("settings.ambient_attenuation", self.ambient_attenuation, 0.0, 1e3))
         s(self, "step_voxels", as_real("settings.step_voxels", self.step_voxels, 0.05, 4.0))
         s(self, "supersample", as_int("settings.supersample", self.supersample, 1, 8))
+        if not isinstance(self.antialias, (bool, np.bool_)):
+            raise ValueError(f"settings.antialias must be a bool, got {self.antialias!r}")
+        s(self, "antialias", bool(self.antialias))
+        s(self, "antialias_budget", as_real("settings.antialias_budget", self.antialias_budget, 0.0, 8.0))
         if not isinstance(self.jitter, (bool, np.bool_)):
             raise ValueError(f"settings.jitter must be a bool, got {self.jitter!r}")
         s(self, "jitter", bool(self.jitter))
@@ -267,7 +301,7 @@ def render(
         step = h
         jitter = False
     else:
-        n_oct = settings.octaves if settings.multiple_scattering else 1
+        n_oct = settings.octaves if settings.multiple_scattering and settings.ms_model == "octaves" else 1
         g_f, g_b, w_b = settings.g_forward, settings.g_back, settings.back_weight
         amb_k = settings.ambient_attenuation
         step = settings.step_voxels * h
@@ -299,13 +333,112 @@ def render(
         occ = kernels.occupancy(d, kernels.BRICK)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
-        kernels.render_kernel(
-            d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
-            camera.position.astype(np.float64), forward, right, true_up,
-            math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, settings.supersample,
-            sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
-            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
-            use_ambient,
-            step, jitter, settings.seed, settings.min_transmittance, out,
-        )
+        alpha = np.empty((camera.height, camera.width), dtype=np.float32)
+
+        def march(pixels: np.ndarray, supersample: int) -> None:
+            kernels.render_kernel(
+                d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
+                camera.position.astype(np.float64), forward, right, true_up,
+                math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, supersample,
+                sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
+                settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
+                use_ambient, step, jitter, settings.seed, settings.min_transmittance, pixels, out, alpha,
+            )
+
+        march(np.arange(camera.width * camera.height, dtype=np.int64), settings.supersample)
+        if shading == "physical" and settings.antialias and settings.supersample == 1:
+            edges = _edge_pixels(out, settings.antialias_budget, ANTIALIAS_SUPERSAMPLE)
+            if edges.size:
+                march(edges, ANTIALIAS_SUPERSAMPLE)
+        if (shading == "physical" and settings.multiple_scattering and settings.ms_model == "path"
+                and sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0):
+            ms = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha)
+            out += ms[..., None] * sun_irr.astype(np.float32)[None, None, :]
     return out
+
+
+def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
+    """Flat indices of the pixels to march again with n x n rays: those whose radiance differs most from a
+    neighbour's (the largest absolute difference over the 8 neighbours, summed over the channels), at most
+    ``budget * pixels / n^2`` of them, and only those above 1 % of the image's brightest radiance (a smooth image
+    costs nothing extra). Ties keep the lower index, so the choice does not depend on anything but the image."""
+    lum = image.sum(axis=2, dtype=np.float64)
+    padded = np.pad(lum, 1, mode="edge")
+    h, w = lum.shape
+    contrast = np.zeros_like(lum)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                np.maximum(contrast, np.abs(padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] - lum), out=contrast)
+    flat = contrast.reshape(-1)
+    limit = int(budget * flat.size / (n * n))
+    candidates = np.flatnonzero(flat > 0.01 * max(float(lum.max()), 1e-30))
+    if limit <= 0 or candidates.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(-flat[candidates], kind="stable")[:limit]
+    return np.sort(candidates[order]).astype(np.int64)
+
+
+def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
+                 origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, settings: RenderSettings,
+                 alpha: np.ndarray) -> np.ndarray:
+    """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
+    of n x n pixels, then per pixel its opacity times the bilinear interpolation of the cells' radiance per unit
+    opacity (so the light keeps the silhouette of the full-resolution march)."""
+    height, width = alpha.shape
+    block = max(1, math.ceil(math.sqrt(width * height / settings.ms_pixels)))
+    rows, cols = -(-height // block), -(-width // block)
+    pad = np.zeros((rows * block, cols * block), dtype=np.float32)
+    pad[:height, :width] = alpha
+    cells = pad.reshape(rows, block, cols, block)
+    occupied = (cells.max(axis=(1, 3)) > 0.0).astype(np.uint8)
+    f, albedo_s, g_forward_s, back_weight_s = scatter.delta_m(settings.albedo, settings.g_forward, settings.g_back,
+                                                              settings.back_weight)
+    maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
+    forward, right, true_up = camera.basis()
+    ms = np.empty((rows, cols), dtype=np.float32)
+    samples = max(1, min(settings.ms_samples, settings.ms_paths // max(1, int(occupied.sum()))))
+    scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
+                      settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
+                      back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
+                      math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
+                      settings.seed, occupied, ms)
+    # cell opacity: the mean over the cell's pixels inside the image
+    inside = np.zeros_like(pad)
+    inside[:height, :width] = 1.0
+    cell_alpha = cells.sum(axis=(1, 3)) / inside.reshape(rows, block, cols, block).sum(axis=(1, 3))
+    if settings.ms_filter > 0.0:
+        ms, cell_alpha = _gaussian(ms, settings.ms_filter), _gaussian(cell_alpha, settings.ms_filter)
+    per_alpha = np.divide(ms, cell_alpha, out=np.zeros_like(ms), where=cell_alpha > 1e-6)
+    if block == 1:
+        return alpha * per_alpha
+    v = (np.arange(height) + 0.5) / block - 0.5
+    u = (np.arange(width) + 0.5) / block - 0.5
+    return alpha * _bilinear_rows_cols(per_alpha, v, u)
+
+
+def _gaussian(a: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable Gaussian blur (standard deviation ``sigma`` cells, truncated at 3 sigma), zero outside."""
+    r = max(1, int(math.ceil(3.0 * sigma)))
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    w /= w.sum()
+    out = np.asarray(a, dtype=np.float64)
+    for axis in (0, 1):
+        padded = np.pad(out, [(r, r) if ax == axis else (0, 0) for ax in (0, 1)])
+        n = out.shape[axis]
+        out = sum(w[i] * np.take(padded, np.arange(i, i + n), axis=axis) for i in range(2 * r + 1))
+    return out.astype(np.float32)
+
+
+def _bilinear_rows_cols(a: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """a sampled bilinearly at every (v[i], u[j]) (cell-centre coordinates, clamped to the edge cells)."""
+    def axis(c: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c = np.clip(c, 0.0, n - 1.0)
+        i0 = np.minimum(np.floor(c).astype(np.int64), max(n - 2, 0))
+        return i0, np.minimum(i0 + 1, n - 1), (c - i0).astype(np.float32)
+    r0, r1, fr = axis(v, a.shape[0])
+    c0, c1, fc = axis(u, a.shape[1])
+    top = a[r0][:, c0] * (1 - fc) + a[r0][:, c1] * fc
+    bottom = a[r1][:, c0] * (1 - fc) + a[r1][:, c1] * fc
+    return (top * (1 - fr)[:, None] + bottom * fr[:, None]).astype(np.float32)

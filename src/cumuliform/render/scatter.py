@@ -1,0 +1,278 @@
+"""Multiply scattered sunlight by a path tracer (compiled kernels), for the ``"physical"`` shading.
+
+What the camera march cannot do cheaply (light that scattered twice or more) is estimated by Monte Carlo on an
+image of at most ``ms_pixels`` pixels; docs/rendering.md section 4 has the measurements behind every choice.
+
+Estimator, per camera path (backward from the camera, sun only):
+
+* vertex 0: the first collision along the camera ray (delta tracking in the true medium). Its sun term is single
+  scattering, which the march computes exactly, so it adds nothing here; the path scatters on with the true
+  two-lobe phase function.
+* vertex 1: collision in the true medium; next-event estimation toward the sun with the true phase function and
+  the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
+  higher ones). Scatters on with the true phase function.
+* vertices >= 2: a random walk in the delta-M-scaled medium: the forward lobe HG(g_f) is split into a fraction
+  ``g_f^2`` of unscattered light and a lobe HG((g_f - g_f^2) / (1 - g_f^2)) (Wiscombe's delta-M, truncated at the
+  second moment, applied to the forward lobe only), so extinction becomes ``f sigma_t`` with
+  ``f = 1 - (1 - w) g_f^2 albedo``, the albedo ``albedo (1 - (1 - w) g_f^2) / f``; next-event estimation with the
+  scaled phase function through ``exp(-f tau_sun)``. Higher orders forget the forward peak's detail; what the
+  scaling buys is a phase function with a 10x lower peak, which is where an exact estimator's variance comes from.
+
+Free flights are delta tracking against per-brick majorants (``brick_majorant``); the sun's optical depth at a
+vertex is the march's (``kernels.sun_depth_at``: the swept grid plus the segment to the next plane). Russian
+roulette on the path weight times the vertex's scaled sun transmittance ends paths that wander deep into a cloud
+(unbiased: survivors are reweighted). Every pixel has its own random stream, seeded from (seed, pixel): the
+image does not depend on the thread count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from cumuliform.render.kernels import _axis, _hg, _trilinear, box_interval, sun_depth_at
+
+__all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
+
+MS_BRICK = 4
+"""Edge (voxels) of the bricks whose majorants bound delta tracking: 4 fits cloud edges (measured: 8 was slower on
+thick clouds, whose bricks then span both air and the cloud's core)."""
+
+MAX_DEPTH = 1024
+"""Longest path (vertices); with albedo 0.99 and roulette, practically unbounded."""
+
+
+def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) -> tuple[float, float, float, float]:
+    """(f, albedo*, g_forward*, back_weight*) of the delta-M-scaled medium: the forward lobe loses a fraction
+    g_forward^2 into its delta peak; extinction scales by f, the back lobe keeps its shape and gains weight."""
+    peak = g_forward * g_forward
+    lost = (1.0 - back_weight) * peak
+    f = 1.0 - lost * albedo
+    g_star = (g_forward - peak) / (1.0 - peak) if peak < 1.0 else 0.0
+    return f, albedo * (1.0 - lost) / f, g_star, back_weight / (1.0 - lost)
+
+
+@njit(cache=True, parallel=True)
+def brick_majorant(density, scale, brick):
+    """float32 (ceil(nz/B), ceil(ny/B), ceil(nx/B)): the largest extinction a trilinear sample inside each brick can
+    take (the maximum over the voxels of its footprint, as ``kernels.occupancy``), slightly raised."""
+    nz, ny, nx = density.shape
+    mz = (nz + brick - 1) // brick
+    my = (ny + brick - 1) // brick
+    mx = (nx + brick - 1) // brick
+    out = np.zeros((mz, my, mx), dtype=np.float32)
+    for b in prange(mz * my):
+        bz = b // my
+        by = b % my
+        for bx in range(mx):
+            m = 0.0
+            for k in range(bz * brick, min(nz, (bz + 1) * brick + 1)):
+                for j in range(by * brick, min(ny, (by + 1) * brick + 1)):
+                    for i in range(bx * brick, min(nx, (bx + 1) * brick + 1)):
+                        m = max(m, density[k, j, i])
+            out[bz, by, bx] = np.float32(m * scale * 1.0001)
+    return out
+
+
+@njit(cache=True, inline="always")
+def _seed(seed, a, b):
+    """A non-zero 64-bit state from (seed, a, b) (splitmix64 finaliser)."""
+    x = (np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(a) * np.uint64(0xBF58476D1CE4E5B9)
+         + np.uint64(b) * np.uint64(0x94D049BB133111EB) + np.uint64(0x2545F4914F6CDD1D))
+    x ^= x >> np.uint64(30)
+    x *= np.uint64(0xBF58476D1CE4E5B9)
+    x ^= x >> np.uint64(27)
+    x *= np.uint64(0x94D049BB133111EB)
+    x ^= x >> np.uint64(31)
+    if x == np.uint64(0):
+        x = np.uint64(1)
+    return x
+
+
+@njit(cache=True, inline="always")
+def _uniform(state):
+    """(state, u in [0, 1)): xorshift64* (Vigna 2016), 53-bit output."""
+    x = state
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    return x, float((x * np.uint64(2685821657736338717)) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _hg_cos(g, u):
+    """cos(theta) of a Henyey-Greenstein sample."""
+    if abs(g) < 1e-4:
+        return 1.0 - 2.0 * u
+    s = (1.0 - g * g) / (1.0 - g + 2.0 * g * u)
+    return min(max((1.0 + g * g - s * s) / (2.0 * g), -1.0), 1.0)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _turn(dx, dy, dz, c, phi):
+    """The unit direction at angle acos(c) from (dx, dy, dz), azimuth phi."""
+    s = math.sqrt(max(0.0, 1.0 - c * c))
+    if abs(dz) < 0.999:
+        ax, ay, az = -dy, dx, 0.0
+    else:
+        ax, ay, az = 0.0, -dz, dy
+    n = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
+    ax *= n
+    ay *= n
+    az *= n
+    bx = dy * az - dz * ay
+    by = dz * ax - dx * az
+    bz = dx * ay - dy * ax
+    cp = math.cos(phi)
+    sp = math.sin(phi)
+    ex = c * dx + s * (cp * ax + sp * bx)
+    ey = c * dy + s * (cp * ay + sp * by)
+    ez = c * dz + s * (cp * az + sp * bz)
+    n = 1.0 / math.sqrt(ex * ex + ey * ey + ez * ez)
+    return ex * n, ey * n, ez * n
+
+
+@njit(cache=True, fastmath=True)
+def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scale, brick, origin, h, state):
+    """Delta tracking from t to t_end against the brick majorants (times ``maj_scale``): (t of the collision, or
+    -1 if the ray leaves, the extinction there, state)."""
+    nz, ny, nx = density.shape
+    mz, my, mx = maj.shape
+    inv_h = 1.0 / h
+    while t < t_end:
+        ux = (ox + t * dx - origin[0]) * inv_h - 0.5
+        uy = (oy + t * dy - origin[1]) * inv_h - 0.5
+        uz = (oz + t * dz - origin[2]) * inv_h - 0.5
+        bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
+        by = min(max(int(math.floor(uy / brick)), 0), my - 1)
+        bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+        t_exit = t_end
+        if dx > 0.0 and bx < mx - 1:
+            t_exit = min(t_exit, t + ((bx + 1) * brick - ux) * h / dx)
+        elif dx < 0.0 and bx > 0:
+            t_exit = min(t_exit, t + (bx * brick - ux) * h / dx)
+        if dy > 0.0 and by < my - 1:
+            t_exit = min(t_exit, t + ((by + 1) * brick - uy) * h / dy)
+        elif dy < 0.0 and by > 0:
+            t_exit = min(t_exit, t + (by * brick - uy) * h / dy)
+        if dz > 0.0 and bz < mz - 1:
+            t_exit = min(t_exit, t + ((bz + 1) * brick - uz) * h / dz)
+        elif dz < 0.0 and bz > 0:
+            t_exit = min(t_exit, t + (bz * brick - uz) * h / dz)
+        t_exit += 1e-7 * h
+        m = maj[bz, by, bx] * maj_scale
+        if m <= 0.0:
+            t = t_exit
+            continue
+        while True:
+            state, u = _uniform(state)
+            t -= math.log(1.0 - u) / m
+            if t >= t_exit:
+                t = t_exit
+                break
+            i0, i1, fx = _axis((ox + t * dx - origin[0]) * inv_h - 0.5, nx)
+            j0, j1, fy = _axis((oy + t * dy - origin[1]) * inv_h - 0.5, ny)
+            k0, k1, fz = _axis((oz + t * dz - origin[2]) * inv_h - 0.5, nz)
+            sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+            state, u = _uniform(state)
+            if u * m < sigma:
+                return t, sigma, state
+    return -1.0, 0.0, state
+
+
+@njit(cache=True, fastmath=True)
+def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, h, lo, hi, tau_p, perm, iperm, sp,
+             sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s):
+    """Multiply scattered sun radiance (per unit irradiance) along one camera ray (see the module docstring)."""
+    inv_h = 1.0 / h
+    sx = sun_dir[0]
+    sy = sun_dir[1]
+    sz = sun_dir[2]
+    radiance = 0.0
+    weight = 1.0
+    for depth in range(MAX_DEPTH):
+        scaled = depth >= 2
+        t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+        t0 = max(t0, 0.0)
+        if t1 <= t0:
+            break
+        k = f if scaled else 1.0
+        t, sigma, state = _free_flight(ox, oy, oz, dx, dy, dz, t0, t1, density, scale * k, maj, k, brick, origin, h,
+                                       state)
+        if t < 0.0:
+            break
+        ox += t * dx
+        oy += t * dy
+        oz += t * dz
+        c = sx * dx + sy * dy + sz * dz
+        if depth >= 1:
+            ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, (oz - origin[2]) * inv_h - 0.5,
+                              (oy - origin[1]) * inv_h - 0.5, (ox - origin[0]) * inv_h - 0.5, sigma / k)
+            sun = math.exp(-f * ts)
+            if scaled:
+                weight *= albedo_s
+                radiance += weight * sun * ((1.0 - back_weight_s) * _hg(c, g_forward_s) + back_weight_s * _hg(c, g_back))
+                # roulette where the walk has little light left to find (deep inside, or a small weight)
+                if depth >= 4:
+                    q = min(1.0, 8.0 * weight * max(sun, 0.02))
+                    state, u = _uniform(state)
+                    if u >= q:
+                        break
+                    weight /= q
+            else:
+                weight *= albedo
+                radiance += weight * sun * ((1.0 - back_weight) * _hg(c, g_forward) + back_weight * _hg(c, g_back))
+        else:
+            weight *= albedo
+        state, u1 = _uniform(state)
+        state, u2 = _uniform(state)
+        state, u3 = _uniform(state)
+        if scaled:
+            g = g_back if u1 < back_weight_s else g_forward_s
+        else:
+            g = g_back if u1 < back_weight else g_forward
+        dx, dy, dz = _turn(dx, dy, dz, _hg_cos(g, u2), 2.0 * math.pi * u3)
+    return radiance, state
+
+
+@njit(cache=True, fastmath=True, parallel=True)
+def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back,
+              back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right, true_up, tan_half,
+              width, height, block, samples, seed, occupied, out):
+    """Multiply scattered radiance per unit sun irradiance, float32 ``out`` (ceil(height / block),
+    ceil(width / block)): each cell averages ``samples`` paths through uniformly random points of its block of
+    ``block`` x ``block`` image pixels (clipped at the image's edge). Cells whose ``occupied`` flag is 0 (no
+    cloud along any of their rays) are 0."""
+    nz, ny, nx = density.shape
+    lo = np.array([origin[0], origin[1], origin[2]])
+    hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
+    aspect = width / height
+    rows, cols = out.shape
+    for r in prange(rows):
+        for q in range(cols):
+            if occupied[r, q] == 0:
+                out[r, q] = 0.0
+                continue
+            y0 = r * block
+            x0 = q * block
+            bh = min(block, height - y0)
+            bw = min(block, width - x0)
+            state = _seed(seed, r, q)
+            acc = 0.0
+            for _ in range(samples):
+                state, u1 = _uniform(state)
+                state, u2 = _uniform(state)
+                yv = (1.0 - 2.0 * (y0 + u1 * bh) / height) * tan_half
+                xv = (2.0 * (x0 + u2 * bw) / width - 1.0) * tan_half * aspect
+                dx = forward[0] + xv * right[0] + yv * true_up[0]
+                dy = forward[1] + xv * right[1] + yv * true_up[1]
+                dz = forward[2] + xv * right[2] + yv * true_up[2]
+                n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+                radiance, state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state,
+                                           density, scale, maj, brick, origin, h, lo, hi, tau_p, perm, iperm, sp,
+                                           sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s,
+                                           g_forward_s, back_weight_s)
+                acc += radiance
+            out[r, q] = np.float32(acc / samples)
