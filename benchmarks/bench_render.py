@@ -1,30 +1,135 @@
-"""Benchmark: splat and render the last step of fig5 (about 4.5 million particles), and Mitsuba at equal error.
+"""Benchmark: the renderer's accuracy against Mitsuba 3 next to its time, and fig5's splat + render at 1280x720.
 
-Prints one JSON object. Goals (issue 4, 2-core machine): splat + render under 2 s per frame at 1280x720, and at
-least 10x faster than Mitsuba at equal error. The equal-error comparison runs in single scattering (the mode in
-which cumuliform's renderer is validated against Mitsuba, tests/test_render_mitsuba.py) at a reduced resolution
-(--mitsuba-resolution, default 160x90) so that a Mitsuba reference fits in minutes here: the reference is two
-independent renders, both errors are measured against the noise-free reference (noise removed in quadrature),
-and Mitsuba is timed at doubling sample counts until its error falls to cumuliform's.
+Prints one JSON object. Goals (issue 12, 2-core machine):
 
-    python benchmarks/bench_render.py                  # --no-mitsuba to time cumuliform only
+* accuracy: the default ``physical`` shading within +-5 % of the mean radiance and at most 10 % relative RMSE of
+  Mitsuba 3 ``volpath`` multiple scattering (max_depth 512, no Russian roulette, albedo 0.99), linear radiance
+  over the cloud's pixels (opacity > 5 %), the reference's own noise removed in quadrature, on three thick clouds
+  (``make_volumes``) seen from the side, toward the sun and from below (``views``), sun only (no sky, no ground);
+* speed: splat + render of fig5's last step at 1280x720 under 2 s; at least 20x faster than Mitsuba's
+  ``llvm_ad_rgb`` at equal error (Mitsuba's sample count interpolated to our error: an unbiased renderer's error
+  against the noise-free reference is its noise, which falls as 1/sqrt(spp));
+* anti-aliasing: at 160x90 the default image within 5 % relative RMSE of a 4x4 supersampled one, at no more than
+  1.5x the cost of one ray per pixel.
+
+Mitsuba references are two independent halves (seeds 1 and 2) cached as .npy under ``--cache`` keyed by scene,
+view, size, spp and depth: each is computed once (minutes per half here).
+
+    python benchmarks/bench_render.py --cache /work/scratch/light/refs          # everything
+    python benchmarks/bench_render.py --only timing                              # fig5 timing only
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 import time
+from pathlib import Path
 
 import numba
 import numpy as np
 
-from cumuliform import default_primitive
-from cumuliform.hybrid import HybridSimulation
-from cumuliform.render import Camera, RenderSettings, render
-from cumuliform.scene import load_scene
-from cumuliform.volume import FrameBuffers, animation_grid, cloud_water_ceiling, frame_density
+from cumuliform.render import Camera, Ground, RenderSettings, Sky, Sun, render
+from cumuliform.render.camera import content_bounds
+from cumuliform.volume import GridSpec
+
+SUN_SIDE = (-0.5, -0.4, 0.75)
+"""Toward the sun for the side and below views: from the camera's left, in front of the cloud, 49 degrees up."""
+SUN_TOWARD = (0.3, 0.85, 0.42)
+"""Toward the sun for the silver-lining view: behind the cloud, 25 degrees up (scattering angle 33 degrees)."""
+VIEWS = ("side", "toward_sun", "below")
+MAX_DEPTH = 512
+
+
+def make_volumes() -> dict[str, tuple[np.ndarray, GridSpec]]:
+    """The benchmark's clouds, (density (nz, ny, nx) kg/kg, grid), each cropped to its non-zero voxels plus one:
+
+    * ``validation``: ``mitsuba_reference.ValidationScene`` (64^3 voxels of 10 m, up to 0.12 /m);
+    * ``primitive``: the default primitive's last frame, its particles splatted on a grid of the primitive's
+      particle spacing (50 m) with weights water x spacing^3 (``volume.particle_weights`` for R = 1): about
+      0.9 x 0.9 x 2.6 km, up to 0.3 /m;
+    * ``fig6``: the fig6 preset's last step (``frame_density`` on ``animation_grid``, the cloud-water ceiling
+      applied): about 3.5 x 3.3 x 4 km of 59 m voxels, up to 0.25 /m.
+
+    The only place that builds volumes from the simulation's API (which is changing)."""
+    from cumuliform import default_primitive
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.render.mitsuba_reference import ValidationScene
+    from cumuliform.scene import load_scene
+    from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density, splat
+
+    v = ValidationScene()
+    out = {"validation": (v.density, GridSpec(origin=tuple(v.origin), voxel_size=v.voxel_size, shape=v.shape))}
+    primitive = default_primitive()
+    last = primitive.n_frames - 1
+    positions, water = primitive.frame_positions(last), primitive.frame_cloud_water(last)
+    spacing = float(primitive.params["spacing_m"])
+    cloudy = water > 0
+    grid = GridSpec.from_bounds(positions[cloudy].min(0), positions[cloudy].max(0), voxel_size=spacing)
+    out["primitive"] = _crop(splat(positions, (water * spacing**3).astype(np.float32), grid), grid)
+    sim = HybridSimulation.build(load_scene("fig6"))
+    grid = animation_grid(sim, [sim.steps])
+    out["fig6"] = _crop(frame_density(sim, sim.steps, grid, ceiling=cloud_water_ceiling(sim)).density, grid)
+    return out
+
+
+def _crop(density: np.ndarray, grid: GridSpec) -> tuple[np.ndarray, GridSpec]:
+    """The box of the non-zero voxels plus one voxel on every side (empty space only slows Mitsuba down)."""
+    nz = np.nonzero(density)
+    lo = [max(0, int(a.min()) - 1) for a in nz]
+    hi = [min(n, int(a.max()) + 2) for a, n in zip(nz, density.shape)]
+    d = np.ascontiguousarray(density[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+    origin = np.asarray(grid.origin) + grid.voxel_size * np.array([lo[2], lo[1], lo[0]])
+    return d, GridSpec(origin=tuple(origin), voxel_size=grid.voxel_size, shape=d.shape)
+
+
+def views(density: np.ndarray, grid: GridSpec, pixels: int = 6400) -> dict[str, tuple[Camera, Sun]]:
+    """(camera, sun) per view, about ``pixels`` pixels with the cloud's proportions: ``side`` and ``toward_sun``
+    from -y (fov 30, ``Camera.view``), the sun from the front left or behind; ``below`` from the ground under the
+    cloud, the field of view 0.8 of ``Camera.view``'s (a closer framing of the base)."""
+    lo, hi = content_bounds(density, np.asarray(grid.origin), grid.voxel_size)
+    ext = hi - lo
+    out = {}
+    for name in VIEWS:
+        aspect = min(max(ext[0] / (ext[1] if name == "below" else ext[2]), 0.5), 2.0)
+        h = int(round(math.sqrt(pixels / aspect)))
+        w = int(round(aspect * h))
+        if name == "below":
+            cam = Camera.view(grid, "below", width=w, height=h, density=density)
+            half = math.atan(math.tan(math.radians(cam.fov_deg) / 2) * 0.8)
+            cam = Camera(cam.position, cam.target, cam.up, math.degrees(2 * half), w, h)
+        else:
+            cam = Camera.view(grid, "side", width=w, height=h, density=density, fov_deg=30.0)
+        sun = Sun(direction=SUN_TOWARD if name == "toward_sun" else SUN_SIDE, colour=(1, 1, 1), strength=math.pi)
+        out[name] = (cam, sun)
+    return out
+
+
+def reference_halves(cache: Path, scene: str, view: str, density: np.ndarray, grid: GridSpec, camera: Camera,
+                     sun: Sun, spp: int, variant: str) -> tuple[np.ndarray, np.ndarray]:
+    """Mitsuba's two halves (seeds 1, 2) of ``spp`` samples each, from the cache or rendered and cached."""
+    from cumuliform.render.mitsuba_reference import render_mitsuba
+
+    halves = []
+    for seed in (1, 2):
+        path = cache / f"{scene}_{view}_{camera.width}x{camera.height}_spp{spp}_d{MAX_DEPTH}_s{seed}.npy"
+        if not path.exists():
+            cache.mkdir(parents=True, exist_ok=True)
+            image = render_mitsuba(density, grid, camera, sun, RenderSettings(), max_depth=MAX_DEPTH, spp=spp,
+                                   seed=seed, variant=variant, rr_depth=MAX_DEPTH)
+            np.save(path, image)
+        halves.append(np.load(path))
+    return halves[0], halves[1]
+
+
+def cloud_mask(density: np.ndarray, grid: GridSpec, camera: Camera, threshold: float = 0.05) -> np.ndarray:
+    """Pixels whose opacity (4x4 rays, the march's transmittance) exceeds ``threshold``."""
+    t = render(density, grid, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
+               settings=RenderSettings(albedo=0.0, supersample=4, min_transmittance=0.0))
+    return (1.0 - t[..., 0]) > threshold
 
 
 def best_of(repeat: int, work) -> tuple[float, object]:
@@ -36,15 +141,96 @@ def best_of(repeat: int, work) -> tuple[float, object]:
     return min(times), result
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="fig5")
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--no-mitsuba", action="store_true")
-    parser.add_argument("--mitsuba-resolution", default="160x90")
-    parser.add_argument("--reference-spp", type=int, default=256)
-    args = parser.parse_args()
-    scene = load_scene(args.preset)
+def accuracy(args, variant: str) -> list[dict]:
+    from cumuliform.render.mitsuba_reference import cloud_error, render_mitsuba
+
+    rows = []
+    volumes = make_volumes()
+    for scene, (density, grid) in volumes.items():
+        spp = args.reference_spp.get(scene, 64)
+        for view, (camera, sun) in views(density, grid).items():
+            halves = reference_halves(Path(args.cache), scene, view, density, grid, camera, sun, spp, variant)
+            mask = cloud_mask(density, grid, camera)
+            row = {"scene": scene, "view": view, "size": [camera.width, camera.height],
+                   "reference_spp": 2 * spp, "cloud_pixels": int(mask.sum())}
+            for label, settings in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves"))):
+                render(density, grid, camera.with_size(8, 8), sun, None, None, settings=settings)
+                seconds, image = best_of(args.repeat, lambda: render(density, grid, camera, sun, None, None,
+                                                                     settings=settings))
+                error = cloud_error(image, halves, mask)
+                row[label] = {"seconds": round(seconds, 3)} | {k: round(v, 4) for k, v in error.items()}
+            if args.equal_error:
+                row["mitsuba"] = equal_error(density, grid, camera, sun, halves, mask, spp, variant,
+                                             row["path"], render_mitsuba)
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    return rows
+
+
+def equal_error(density, grid, camera, sun, halves, mask, spp, variant, ours, render_mitsuba) -> dict:
+    """Mitsuba's time to reach our error. Its error at n spp against the noise-free reference is its noise,
+    ``noise_half * sqrt(spp / n)`` (``noise_half``: one half's, from the two halves); n is solved for, and its time
+    interpolated linearly between two timed renders (``--timing-spp`` samples and a quarter of them)."""
+    a, b = (np.asarray(x, np.float64)[mask] for x in halves)
+    mean = 0.5 * (a + b).mean()
+    noise_half = math.sqrt(np.mean((a - b) ** 2) / 2.0) / mean
+    target = max(ours["corrected"], 1e-3)
+    n_equal = spp * (noise_half / target) ** 2
+    timed = {}
+    for n in (4, 16):
+        started = time.perf_counter()
+        render_mitsuba(density, grid, camera, sun, RenderSettings(), max_depth=MAX_DEPTH, spp=n, seed=7,
+                       variant=variant, rr_depth=MAX_DEPTH)
+        timed[n] = time.perf_counter() - started
+    per_spp = (timed[16] - timed[4]) / 12.0
+    seconds = max(timed[4] + per_spp * (n_equal - 4), 0.0)
+    return {"variant": variant, "noise_per_half": round(noise_half, 4), "spp_at_equal_error": round(n_equal, 1),
+            "timed_s": {str(k): round(v, 2) for k, v in timed.items()}, "seconds_at_equal_error": round(seconds, 1),
+            "speedup": round(seconds / ours["seconds"], 1)}
+
+
+def antialiasing(repeat: int) -> dict:
+    """fig5's last step at 160x90 (sky and ground on): the default against 4x4 supersampling, and the march's cost
+    with and without the adaptive pass (octave shading, so that the path tracer's cost does not hide it)."""
+    density, grid, sun, sky, ground = _fig5()
+    camera = Camera.view(grid, "side", width=160, height=90)
+    out = {}
+    for label, base in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves"))):
+        render(density, grid, camera, sun, sky, ground, settings=base)
+        one_s, one = best_of(repeat, lambda: render(density, grid, camera, sun, sky, ground,
+                                                    settings=base.replace(antialias=False)))
+        aa_s, aa = best_of(repeat, lambda: render(density, grid, camera, sun, sky, ground, settings=base))
+        ss_s, ss = best_of(1, lambda: render(density, grid, camera, sun, sky, ground,
+                                             settings=base.replace(supersample=4)))
+        rel = lambda x: float(np.sqrt(np.mean((x - ss) ** 2)) / ss.mean())  # noqa: E731
+        out[label] = {"one_ray_s": round(one_s, 4), "default_s": round(aa_s, 4), "supersample_4_s": round(ss_s, 4),
+                      "cost_ratio": round(aa_s / one_s, 3), "error_one_ray": round(rel(one), 4),
+                      "error_default": round(rel(aa), 4)}
+    return out
+
+
+def _fig5():
+    from cumuliform import default_primitive
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.scene import load_scene
+    from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density
+
+    scene = load_scene("fig5")
+    sim = HybridSimulation.build(scene, primitive=default_primitive())
+    grid = animation_grid(sim, [sim.steps], max_voxels=scene.render.max_voxels)
+    density = frame_density(sim, sim.steps, grid, ceiling=cloud_water_ceiling(sim)).density
+    sun, sky, ground = scene.render.lights()
+    return density, grid, sun, sky, ground
+
+
+def timing(repeat: int) -> dict:
+    """Splat + render of fig5's last step at 1280x720, side view, the scene's lights, default settings."""
+    from cumuliform import default_primitive
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.scene import load_scene
+    from cumuliform.volume import FrameBuffers, animation_grid, cloud_water_ceiling, frame_density
+
+    scene = load_scene("fig5")
     sim = HybridSimulation.build(scene, primitive=default_primitive())
     step = sim.steps
     grid = animation_grid(sim, [step], max_voxels=scene.render.max_voxels)
@@ -56,72 +242,60 @@ def main() -> int:
     def splat():
         return frame_density(sim, step, grid, threads, buffers, out=density, ceiling=ceiling)
 
-    splat()  # compile / warm the buffers
-    splat_s, _ = best_of(args.repeat, splat)
-    params = scene.render
-    sun, sky, ground = params.lights()
+    splat()
+    splat_s, _ = best_of(repeat, splat)
+    sun, sky, ground = scene.render.lights()
     camera = Camera.view(grid, "side", width=1280, height=720)
-    settings = params.settings(threads)
-    render(density, grid, camera.with_size(64, 36), sun, sky, ground, "physical", settings)
-    render_s, _ = best_of(args.repeat, lambda: render(density, grid, camera, sun, sky, ground, "physical", settings))
-    paper_s, _ = best_of(args.repeat, lambda: render(density, grid, camera, sun, sky, ground, "paper", settings))
-    result = {
-        "benchmark": "render", "preset": args.preset, "step": step,
-        "cloud_particles": sim.mapper.count(step), "grid_shape_zyx": list(grid.shape),
-        "voxel_size_m": float(grid.voxel_size), "threads": threads, "resolution": [1280, 720],
-        "splat_s": round(splat_s, 4), "render_physical_s": round(render_s, 4), "render_paper_s": round(paper_s, 4),
-        "splat_plus_render_s": round(splat_s + render_s, 4),
-        "goals": {"splat_plus_render_under_2_s": splat_s + render_s < 2.0},
-    }
-    if not args.no_mitsuba:
-        result["mitsuba"] = equal_error(density, grid, camera, sun, args)
-        result["goals"]["at_least_10x_faster_than_mitsuba"] = result["mitsuba"]["speedup"] >= 10.0
+    out = {"step": step, "cloud_particles": sim.mapper.count(step), "grid_shape_zyx": list(grid.shape),
+           "voxel_size_m": float(grid.voxel_size), "threads": threads, "splat_s": round(splat_s, 4)}
+    for label, settings in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves")),
+                            ("paper", None)):
+        shading = "paper" if settings is None else "physical"
+        settings = settings or RenderSettings()
+        render(density, grid, camera.with_size(64, 36), sun, sky, ground, shading, settings)
+        seconds, _ = best_of(repeat, lambda: render(density, grid, camera, sun, sky, ground, shading, settings))
+        out[f"render_{label}_s"] = round(seconds, 4)
+    out["splat_plus_render_s"] = round(splat_s + out["render_path_s"], 4)
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cache", default=os.path.expanduser("~/.cache/cumuliform/mitsuba-references"))
+    parser.add_argument("--only", choices=("timing", "accuracy", "antialiasing"), default=None)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--no-equal-error", dest="equal_error", action="store_false")
+    parser.add_argument("--reference-spp", default="validation=128,primitive=64,fig6=32",
+                        help="samples per half per scene, e.g. validation=128,primitive=64,fig6=32")
+    args = parser.parse_args()
+    args.reference_spp = {k: int(v) for k, v in (item.split("=") for item in args.reference_spp.split(","))}
+    from cumuliform.render.mitsuba_reference import choose_variant
+
+    result: dict = {"benchmark": "render", "threads": numba.get_num_threads()}
+    if args.only in (None, "timing"):
+        result["fig5_1280x720"] = timing(args.repeat)
+    if args.only in (None, "antialiasing"):
+        result["antialiasing_fig5_160x90"] = antialiasing(args.repeat)
+    if args.only in (None, "accuracy"):
+        variant = choose_variant()
+        rows = accuracy(args, variant)
+        result["accuracy"] = rows
+        paths = [r["path"] for r in rows]
+        result["goals"] = {
+            "mean_within_5_percent": all(abs(p["mean_ratio"] - 1) <= 0.05 for p in paths),
+            "rmse_at_most_10_percent": all(p["corrected"] <= 0.10 for p in paths),
+        }
+        if args.equal_error:
+            result["goals"]["at_least_20x_faster_than_mitsuba"] = all(r["mitsuba"]["speedup"] >= 20 for r in rows)
+    if "fig5_1280x720" in result:
+        result.setdefault("goals", {})["splat_plus_render_under_2_s"] = \
+            result["fig5_1280x720"]["splat_plus_render_s"] < 2.0
+    if "antialiasing_fig5_160x90" in result:
+        aa = result["antialiasing_fig5_160x90"]["octaves"]
+        result.setdefault("goals", {})["antialiasing_within_5_percent_at_1_5x"] = \
+            aa["error_default"] <= 0.05 and aa["cost_ratio"] <= 1.5
     print(json.dumps(result, indent=2))
     return 0
-
-
-def equal_error(density, grid, camera, sun, args) -> dict:
-    """Mitsuba's time to reach cumuliform's error, both measured against the noise-free reference.
-
-    The reference is two independent Mitsuba renders (``error_vs_reference``): their difference measures its own
-    noise, which is removed in quadrature (``corrected``), so a noisy reference does not inflate either error.
-    """
-    from cumuliform.render.mitsuba_reference import choose_variant, error_vs_reference, render_mitsuba
-
-    width, height = (int(v) for v in args.mitsuba_resolution.split("x"))
-    small = camera.with_size(width, height)
-    single = RenderSettings(multiple_scattering=False, threads=numba.get_num_threads())
-    exposure = 16.0  # single scattering without sky is dim (as in tests/test_render_mitsuba.py)
-    variant = choose_variant()
-
-    def mitsuba(spp: int, seed: int) -> np.ndarray:
-        return render_mitsuba(density, grid, small, sun, single, max_depth=2, spp=spp, seed=seed, variant=variant)
-
-    started = time.perf_counter()
-    halves = (mitsuba(args.reference_spp, 1), mitsuba(args.reference_spp, 2))
-    reference_s = time.perf_counter() - started
-    ours_s, ours = best_of(args.repeat, lambda: render(density, grid, small, sun, None, None, "physical", single))
-    ours_error = error_vs_reference(ours, halves, exposure)
-    target = ours_error["corrected"]
-    ladder = []
-    spp = 1
-    while spp <= args.reference_spp:
-        started = time.perf_counter()
-        image = mitsuba(spp, 100 + spp)
-        seconds = time.perf_counter() - started
-        error = error_vs_reference(image, halves, exposure)["corrected"]
-        ladder.append({"spp": spp, "seconds": round(seconds, 3), "corrected_relative_rmse": round(error, 4)})
-        if error <= target:
-            break
-        spp *= 2
-    reached = next((row for row in ladder if row["corrected_relative_rmse"] <= target), None)
-    mitsuba_s = reached["seconds"] if reached else ladder[-1]["seconds"]
-    return {"variant": variant, "resolution": [width, height], "reference_spp": 2 * args.reference_spp,
-            "reference_s": round(reference_s, 2), "reference_noise": round(ours_error["noise"], 4),
-            "cumuliform_s": round(ours_s, 4), "cumuliform_error": {k: round(v, 4) for k, v in ours_error.items()},
-            "ladder": ladder, "mitsuba_s_at_equal_error": round(mitsuba_s, 3),
-            "reached_equal_error": reached is not None,
-            "speedup": round(mitsuba_s / ours_s, 1), "speedup_is_a_lower_bound": reached is None}
 
 
 if __name__ == "__main__":

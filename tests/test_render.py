@@ -455,3 +455,80 @@ def test_columns_equal_the_vertical_sweep():
     np.testing.assert_allclose(up, swept, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(col, swept[0] + 0.5 * 20.0 * 100.0 * d[0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(col, 100.0 * 20.0 * d.sum(axis=0), rtol=1e-5, atol=1e-5)  # trapezoids + half ends
+
+
+def test_antialiasing_approaches_4x4_supersampling_at_half_a_ray_more():
+    """Adaptive supersampling at 160 x 90 on a field of small clouds (the renderer's synthetic field, 64 x 64 x 32
+    voxels of 100 m: clouds a few pixels across, every cloud pixel an edge): one ray per pixel is 8.6 % (relative
+    RMSE) from a 4 x 4 supersampled image, the default 5.9 %, for at most 0.5 extra rays per pixel. (fig5's last
+    step at 160 x 90: 7.4 % and 4.3 %, benchmarks/RESULTS.md.)"""
+    from cumuliform.render.benchmark import synthetic_cumulus_field
+    from cumuliform.render.renderer import ANTIALIAS_SUPERSAMPLE, _edge_pixels
+
+    d, grid = synthetic_cumulus_field(shape=(32, 64, 64), voxel_size=100.0, clouds=10, seed=2)
+    camera = Camera.view(grid, "side", 160, 90, density=d)
+    args = (d, grid, camera, Sun(), Sky(), Ground())
+    octaves = RenderSettings(ms_model="octaves")  # the march alone: no Monte Carlo noise in the comparison
+    one = render(*args, settings=octaves.replace(antialias=False))
+    default = render(*args, settings=octaves)
+    fine = render(*args, settings=octaves.replace(supersample=4))
+    assert relative_rmse(one, fine) > 0.08
+    assert relative_rmse(default, fine) < 0.065
+    refined = _edge_pixels(one, octaves.antialias_budget, ANTIALIAS_SUPERSAMPLE)
+    assert 0 < refined.size * ANTIALIAS_SUPERSAMPLE**2 <= 0.5 * camera.width * camera.height
+    # path-traced multiple scattering does not change the comparison: both images share its cells and streams
+    path_default = render(*args)
+    path_fine = render(*args, settings=RenderSettings(supersample=4))
+    assert relative_rmse(path_default, path_fine) < 0.07
+
+
+def test_delta_m_scaling_keeps_absorption_and_transport_extinction():
+    """Similarity relations of the delta-M-scaled medium: absorption f (1 - albedo*) = 1 - albedo and transport
+    extinction f (1 - albedo* g*) = 1 - albedo g, with g the phase function's mean cosine; the scaled forward
+    lobe keeps its first moment outside the delta peak."""
+    from cumuliform.render.scatter import delta_m
+
+    albedo, gf, gb, w = 0.99, 0.8, -0.3, 0.2
+    f, a_s, gf_s, w_s = delta_m(albedo, gf, gb, w)
+    g = (1 - w) * gf + w * gb
+    g_s = (1 - w_s) * gf_s + w_s * gb
+    assert f * (1 - a_s) == pytest.approx(1 - albedo)
+    assert f * (1 - a_s * g_s) == pytest.approx(1 - albedo * g)
+    assert gf * gf + (1 - gf * gf) * gf_s == pytest.approx(gf)
+    assert 0 < w_s < 1 and abs(g_s) < 0.2  # a nearly isotropic phase function: where the variance goes down
+
+
+def test_brick_majorant_bounds_every_trilinear_sample_in_its_brick():
+    from cumuliform.render.scatter import MS_BRICK, brick_majorant
+
+    d = blobs(shape=(13, 17, 21))
+    maj = brick_majorant(d, 100.0, MS_BRICK)
+    rng = np.random.default_rng(1)
+    u = rng.uniform(-0.5, np.array(d.shape[::-1]) - 0.5, size=(20000, 3))
+    sigma = 100.0 * trilinear(d, u)
+    b = np.clip(np.floor(u / MS_BRICK).astype(int), 0, np.array(maj.shape[::-1]) - 1)
+    assert (sigma <= maj[b[:, 2], b[:, 1], b[:, 0]]).all()
+    assert maj.max() <= 100.0 * d.max() * 1.001
+
+
+def test_path_traced_multiple_scattering_converges_and_its_budget_holds():
+    """More paths lower the noise like 1/sqrt(n) around one mean; ms_paths caps the paths per image."""
+    d = blobs()
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 32, 24, density=d)
+    sun = Sun()
+    base = RenderSettings(antialias=False, ms_filter=0.0, jitter=False)  # the march's bytes then ignore the seed
+    single = render(d, grid, camera, sun, settings=base.replace(multiple_scattering=False))
+    images = [render(d, grid, camera, sun, settings=base.replace(ms_samples=n, seed=s)) - single
+              for n, s in ((16, 1), (16, 2), (256, 3), (256, 4))]
+    noise16 = float(np.sqrt(np.mean((images[0] - images[1]) ** 2)))
+    noise256 = float(np.sqrt(np.mean((images[2] - images[3]) ** 2)))
+    assert 2.5 < noise16 / noise256 < 6.5  # sqrt(16) = 4
+    assert abs(images[2].mean() / images[0].mean() - 1.0) < 0.05
+    assert images[2].min() >= 0.0 and images[2].mean() > 0.5 * single.mean()  # a thick cloud: most light is MS
+    capped = render(d, grid, camera, sun, settings=base.replace(ms_samples=256, ms_paths=16, seed=3))
+    assert capped.tobytes() != (images[2] + single).tobytes()
+    with pytest.raises(ValueError, match="ms_model"):
+        RenderSettings(ms_model="diffusion")
+    with pytest.raises(ValueError, match="ms_samples"):
+        RenderSettings(ms_samples=0)

@@ -12,7 +12,8 @@ both (see ``error_vs_reference``): the error against the noise-free reference, `
 noise measured from the halves, and the plain relative RMSE after averaging 4 x 4 pixel blocks, where the
 reference's noise is below 2 %. docs/rendering.md has the same numbers against 2048-sample references.
 
-Multiple scattering (printed, loosely bounded): full ``physical`` shading (octaves on) against ``max_depth = 64``.
+Multiple scattering (asserted): the default shading against ``max_depth = 256`` without Russian roulette on a
+small thick cloud, in linear radiance over the cloud's pixels (``cloud_error``).
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ import time
 import numpy as np
 import pytest
 
-from cumuliform.render import RenderSettings, render
-from cumuliform.render.mitsuba_reference import ValidationScene, choose_variant, error_vs_reference, render_mitsuba
+from cumuliform.render import RenderSettings, Sky, render
+from cumuliform.render.mitsuba_reference import (
+    ValidationScene, choose_variant, cloud_error, error_vs_reference, render_mitsuba,
+)
 
 try:
     import mitsuba  # noqa: F401  (the reference renderer; the test extra pins it)
@@ -39,7 +42,6 @@ except ImportError:  # pragma: no cover - a missing reference must not pass sile
 EXPOSURE_SINGLE = 16.0
 """The single-scattering images are dim (no multiple scattering, no sky): this exposure puts the lit cloud near
 tone-mapped white."""
-EXPOSURE_MULTIPLE = 4.0
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +65,7 @@ def _halves(scene, camera, variant, max_depth, spp, settings):
 @pytest.mark.parametrize("view, spp", [("side", 96), ("above", 48)])
 def test_single_scattering_matches_mitsuba(scene, variant, view, spp):
     camera = scene.camera(view)
-    settings = RenderSettings(multiple_scattering=False, min_transmittance=0.0, supersample=3)
+    settings = RenderSettings(multiple_scattering=False, min_transmittance=0.0, supersample=3, antialias=False)
     t = time.perf_counter()
     halves = _halves(scene, camera, variant, 2, spp, settings)
     t_mitsuba = time.perf_counter() - t
@@ -83,22 +85,33 @@ def test_single_scattering_matches_mitsuba(scene, variant, view, spp):
     assert err["binned"] < 0.05 and err["binned_noise"] < 0.025
 
 
-def test_multiple_scattering_approximation_against_mitsuba(scene, variant):
-    camera = scene.camera("side", 64, 64)
-    settings = RenderSettings(min_transmittance=0.0, supersample=3)
-    t = time.perf_counter()
-    halves = _halves(scene, camera, variant, 64, 64, settings)
-    t_mitsuba = time.perf_counter() - t
-    image = render(scene.density, scene, camera, scene.sun, None, None, settings=settings)
-    single = render(scene.density, scene, camera, scene.sun, None, None,
-                    settings=settings.replace(multiple_scattering=False))
-    ref = 0.5 * (halves[0] + halves[1])
-    err = error_vs_reference(image, halves, EXPOSURE_MULTIPLE)
-    err_single = error_vs_reference(single, halves, EXPOSURE_MULTIPLE)
-    print(f"\nmultiple scattering, Mitsuba {variant} max_depth 64, 2 x 64 spp at 64 x 64 in {t_mitsuba:.1f} s: "
-          + ", ".join(f"{k} {100 * v:.1f} %" for k, v in err.items())
-          + f"; mean radiance ratio {image.mean() / ref.mean():.3f}"
-          + f"; single scattering alone: corrected {100 * err_single['corrected']:.1f} %,"
-          + f" mean ratio {single.mean() / ref.mean():.3f}")
-    assert err["corrected"] < 0.3  # measured 19 % (side) against a 2 x 256-spp 128 x 128 reference
-    assert err["corrected"] < err_single["corrected"]  # the octaves bring it closer than single scattering
+def thick_cloud():
+    """A small thick cloud for CI: the validation blobs on a 32^3 grid of 20 m voxels (the same optical depths
+    across, 2.4 per voxel at the peak instead of 1.2)."""
+    return ValidationScene(n=32, voxel_size=20.0)
+
+
+def test_multiple_scattering_matches_mitsuba(variant):
+    """Default shading (path-traced multiple scattering) against Mitsuba volpath with max_depth 256 and no
+    Russian roulette, albedo 0.99, linear radiance over the cloud's pixels, 48 x 48, 2 x 32 spp (about 30 s).
+
+    Measured (docs/rendering.md section 7): mean ratio 0.99-1.01, corrected error 6-12 % at 81 x 79 against
+    2 x 128 spp. Asserted: mean within 6 %, corrected error under 15 % (the reference's noise, about 30 % per
+    pixel here, makes the corrected error itself uncertain by a few per cent), and under the octaves' error."""
+    scene = thick_cloud()
+    camera = scene.camera("side", 48, 48)
+    halves = tuple(render_mitsuba(scene.density, scene, camera, scene.sun, RenderSettings(), max_depth=256,
+                                  spp=32, seed=seed, variant=variant) for seed in (1, 2))
+    opacity = 1.0 - render(scene.density, scene, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
+                           settings=RenderSettings(albedo=0.0, supersample=4, min_transmittance=0.0))[..., 0]
+    mask = opacity > 0.05
+    image = render(scene.density, scene, camera, scene.sun, None, None)
+    octaves = render(scene.density, scene, camera, scene.sun, None, None, settings=RenderSettings(ms_model="octaves"))
+    err = cloud_error(image, halves, mask)
+    err_octaves = cloud_error(octaves, halves, mask)
+    print(f"\nmultiple scattering, Mitsuba {variant} max_depth 256, 2 x 32 spp at 48 x 48: "
+          + ", ".join(f"{k} {v:.3f}" for k, v in err.items())
+          + f"; octaves: mean ratio {err_octaves['mean_ratio']:.3f}, corrected {err_octaves['corrected']:.3f}")
+    assert abs(err["mean_ratio"] - 1.0) < 0.06
+    assert err["corrected"] < 0.15
+    assert err["corrected"] < err_octaves["corrected"]

@@ -34,7 +34,7 @@ from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun
 from cumuliform.render.renderer import RenderSettings, grid_frame
 
-__all__ = ["choose_variant", "mitsuba_scene", "render_mitsuba", "ValidationScene", "error_vs_reference"]
+__all__ = ["choose_variant", "mitsuba_scene", "render_mitsuba", "ValidationScene", "error_vs_reference", "cloud_error"]
 
 _PROBE = """
 import mitsuba as mi
@@ -249,3 +249,38 @@ def error_vs_reference(image: np.ndarray, halves: tuple[np.ndarray, np.ndarray],
         "binned": math.sqrt(float(np.mean((b_img - b_ref) ** 2))) / b_mean,
         "binned_noise": math.sqrt(float(np.mean((b_a - b_b) ** 2)) / 4.0) / b_mean,
     }
+
+
+def cloud_error(image: np.ndarray, halves: tuple[np.ndarray, np.ndarray], mask: np.ndarray,
+                block: int = 2) -> dict[str, float]:
+    """Error of ``image`` against a two-half Monte Carlo reference in linear radiance over the pixels of ``mask``
+    (the cloud's): the measure of the multiple-scattering goal (docs/rendering.md section 7).
+
+    * ``mean_ratio``: mean of ``image`` over the mask / the reference's;
+    * ``raw``, ``noise``, ``corrected``: relative RMSE (RMSE / the reference's mean, all channels), the
+      reference's own noise sqrt(mean((A - B)^2) / 4), and sqrt(raw^2 - noise^2), the error against the
+      noise-free reference;
+    * ``binned``, ``binned_noise``, ``binned_corrected``: the same after averaging ``block`` x ``block`` pixels
+      (a block counts when any of its pixels is in the mask).
+    """
+    def measure(img: np.ndarray, a: np.ndarray, b: np.ndarray, m: np.ndarray) -> tuple[float, float, float, float]:
+        img, a, b = (np.asarray(x, dtype=np.float64)[m] for x in (img, a, b))
+        ref = 0.5 * (a + b)
+        mean = float(ref.mean())
+        raw2 = float(np.mean((img - ref) ** 2))
+        noise2 = float(np.mean((a - b) ** 2)) / 4.0
+        return float(img.mean()) / mean, math.sqrt(raw2) / mean, math.sqrt(noise2) / mean, \
+            math.sqrt(max(raw2 - noise2, 0.0)) / mean
+
+    def binned(x: np.ndarray) -> np.ndarray:
+        h, w = x.shape[0] // block, x.shape[1] // block
+        return np.asarray(x, dtype=np.float64)[: h * block, : w * block].reshape(h, block, w, block, -1).mean(
+            axis=(1, 3))
+
+    mask = np.asarray(mask, dtype=bool)
+    ratio, raw, noise, corrected = measure(image, halves[0], halves[1], mask)
+    h, w = mask.shape[0] // block, mask.shape[1] // block
+    bmask = mask[: h * block, : w * block].reshape(h, block, w, block).any(axis=(1, 3))
+    _, braw, bnoise, bcorrected = measure(binned(image), binned(halves[0]), binned(halves[1]), bmask)
+    return {"mean_ratio": ratio, "raw": raw, "noise": noise, "corrected": corrected, "binned": braw,
+            "binned_noise": bnoise, "binned_corrected": bcorrected}

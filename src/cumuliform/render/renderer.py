@@ -45,8 +45,9 @@ __all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADI
 
 SHADINGS = ("physical", "paper")
 MS_MODELS = ("path", "octaves")
-ANTIALIAS_SUPERSAMPLE = 4
-"""Rays per axis where ``antialias`` marches a pixel again (the 4 x 4 of the anti-aliasing goal)."""
+ANTIALIAS_SUPERSAMPLE = 2
+"""Rays per axis where ``antialias`` marches a pixel again: 2 x 2 reached 4.3 % of 4 x 4 supersampling on fig5 at
+160 x 90 for half a ray more per pixel, where 3 x 3 reached 5.5 % and 4 x 4 6.2 % (fewer pixels fit the budget)."""
 
 EXTINCTION_PER_QC = 100.0
 """Default extinction (1/m) per unit cloud-water mixing ratio (kg/kg): sigma_t = 100 q_c, so q_c = 0.5 g/kg gives
@@ -110,7 +111,7 @@ class RenderSettings:
     """Each pixel averages supersample^2 rays on a regular sub-pixel grid (a box filter, like Mitsuba's ``box``
     pixel filter); 1: one ray through the pixel centre, plus ``antialias``. 1..8."""
     antialias: bool = True
-    """With supersample 1: march the pixels that differ most from a neighbour again with 4 x 4 rays (adaptive
+    """With supersample 1: march the pixels that differ most from a neighbour again with 2 x 2 rays (adaptive
     supersampling of silhouettes and shadow edges)."""
     antialias_budget: float = 0.5
     """Extra rays of ``antialias``, as a fraction of one ray per pixel (0..8): 0.5 costs at most 1.5x."""
