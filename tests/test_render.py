@@ -532,3 +532,19 @@ def test_path_traced_multiple_scattering_converges_and_its_budget_holds():
         RenderSettings(ms_model="diffusion")
     with pytest.raises(ValueError, match="ms_samples"):
         RenderSettings(ms_samples=0)
+
+
+def test_delta_m_walk_agrees_with_the_exact_estimator():
+    """The delta-M-scaled walk (default) against the unscaled, exact estimator on a thick cloud: the same mean
+    within 3 % (measured 0.2-1 % on the validation views against Mitsuba), at less noise per path."""
+    d = blobs(centres=((0.45, 0.5, 0.5, 0.35, 2e-3),))
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 24, 20, density=d)
+    base = RenderSettings(antialias=False, ms_filter=0.0, jitter=False, ms_samples=512)
+    single = render(d, grid, camera, Sun(), settings=base.replace(multiple_scattering=False))
+    scaled = [render(d, grid, camera, Sun(), settings=base.replace(seed=s)) - single for s in (1, 2)]
+    exact = [render(d, grid, camera, Sun(), settings=base.replace(seed=s, ms_delta_m=False)) - single for s in (1, 2)]
+    mean = lambda pair: 0.5 * float((pair[0] + pair[1]).mean())  # noqa: E731
+    noise = lambda pair: float(np.sqrt(np.mean((pair[0] - pair[1]) ** 2)))  # noqa: E731
+    assert abs(mean(scaled) / mean(exact) - 1.0) < 0.03
+    assert noise(scaled) < noise(exact)

@@ -45,6 +45,8 @@ __all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADI
 
 SHADINGS = ("physical", "paper")
 MS_MODELS = ("path", "octaves")
+MS_FILTER_RANGE = 0.5
+"""Range (natural log of the march's radiance per unit opacity) of the multiple-scattering filter's guide."""
 ANTIALIAS_SUPERSAMPLE = 2
 """Rays per axis where ``antialias`` marches a pixel again: 2 x 2 reached 4.3 % of 4 x 4 supersampling on fig5 at
 160 x 90 for half a ray more per pixel, where 3 x 3 reached 5.5 % and 4 x 4 6.2 % (fewer pixels fit the budget)."""
@@ -89,6 +91,9 @@ class RenderSettings:
     ms_pixels: int = 20000
     """``"path"``: the most multiple-scattering cells per image (>= 1): larger images trace one cell per block of
     n x n pixels, n the smallest that fits, and interpolate (multiply scattered light is smooth)."""
+    ms_delta_m: bool = True
+    """``"path"``: walk the delta-M-scaled medium from the third scattering on (2-3x less variance, within 1 % on
+    the validation views); False: the exact estimator (a reference)."""
     ms_filter: float = 1.0
     """``"path"``: standard deviation (cells) of a Gaussian that smooths the multiple scattering per unit opacity
     (0: none; 0..8)."""
@@ -140,6 +145,9 @@ class RenderSettings:
         s(self, "ms_pixels", as_int("settings.ms_pixels", self.ms_pixels, 1))
         s(self, "ms_paths", as_int("settings.ms_paths", self.ms_paths, 1))
         s(self, "ms_filter", as_real("settings.ms_filter", self.ms_filter, 0.0, 8.0))
+        if not isinstance(self.ms_delta_m, (bool, np.bool_)):
+            raise ValueError(f"settings.ms_delta_m must be a bool, got {self.ms_delta_m!r}")
+        s(self, "ms_delta_m", bool(self.ms_delta_m))
         s(self, "octaves", as_int("settings.octaves", self.octaves, 1, 16))
         s(self, "octave_scattering", as_real("settings.octave_scattering", self.octave_scattering, 1e-6, 1.0))
         s(self, "octave_extinction", as_real("settings.octave_extinction", self.octave_extinction, 1e-6, 1.0))
@@ -353,7 +361,7 @@ def render(
                 march(edges, ANTIALIAS_SUPERSAMPLE)
         if (shading == "physical" and settings.multiple_scattering and settings.ms_model == "path"
                 and sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0):
-            ms = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha)
+            ms = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha, out)
             out += ms[..., None] * sun_irr.astype(np.float32)[None, None, :]
     return out
 
@@ -382,10 +390,11 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
                  origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, settings: RenderSettings,
-                 alpha: np.ndarray) -> np.ndarray:
+                 alpha: np.ndarray, march: np.ndarray) -> np.ndarray:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
-    of n x n pixels, then per pixel its opacity times the bilinear interpolation of the cells' radiance per unit
-    opacity (so the light keeps the silhouette of the full-resolution march)."""
+    of n x n pixels, smoothed per unit opacity by a cross-bilateral filter guided by the march's (noise-free)
+    radiance per unit opacity (``_bilateral``), then per pixel its opacity times the bilinear interpolation of the
+    cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march)."""
     height, width = alpha.shape
     block = max(1, math.ceil(math.sqrt(width * height / settings.ms_pixels)))
     rows, cols = -(-height // block), -(-width // block)
@@ -393,8 +402,11 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     pad[:height, :width] = alpha
     cells = pad.reshape(rows, block, cols, block)
     occupied = (cells.max(axis=(1, 3)) > 0.0).astype(np.uint8)
-    f, albedo_s, g_forward_s, back_weight_s = scatter.delta_m(settings.albedo, settings.g_forward, settings.g_back,
-                                                              settings.back_weight)
+    if settings.ms_delta_m:
+        f, albedo_s, g_forward_s, back_weight_s = scatter.delta_m(settings.albedo, settings.g_forward,
+                                                                  settings.g_back, settings.back_weight)
+    else:  # the unscaled medium: every vertex exact
+        f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
     maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
     forward, right, true_up = camera.basis()
     ms = np.empty((rows, cols), dtype=np.float32)
@@ -409,8 +421,14 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     inside[:height, :width] = 1.0
     cell_alpha = cells.sum(axis=(1, 3)) / inside.reshape(rows, block, cols, block).sum(axis=(1, 3))
     if settings.ms_filter > 0.0:
-        ms, cell_alpha = _gaussian(ms, settings.ms_filter), _gaussian(cell_alpha, settings.ms_filter)
-    per_alpha = np.divide(ms, cell_alpha, out=np.zeros_like(ms), where=cell_alpha > 1e-6)
+        lum = np.zeros_like(pad)
+        lum[:height, :width] = march.sum(axis=2)
+        cell_lum = lum.reshape(rows, block, cols, block).sum(axis=(1, 3)) / inside.reshape(
+            rows, block, cols, block).sum(axis=(1, 3))
+        guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
+        per_alpha = _bilateral(ms, cell_alpha, guide, settings.ms_filter, MS_FILTER_RANGE)
+    else:
+        per_alpha = np.divide(ms, cell_alpha, out=np.zeros_like(ms), where=cell_alpha > 1e-6)
     if block == 1:
         return alpha * per_alpha
     v = (np.arange(height) + 0.5) / block - 0.5
@@ -418,18 +436,24 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     return alpha * _bilinear_rows_cols(per_alpha, v, u)
 
 
-def _gaussian(a: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable Gaussian blur (standard deviation ``sigma`` cells, truncated at 3 sigma), zero outside."""
+def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, sigma_range: float) -> np.ndarray:
+    """Multiple scattering per unit opacity, smoothed: sum w ms / sum w alpha over a (6 sigma + 1)^2 window, with
+    w = exp(-d^2 / 2 sigma^2) exp(-(guide_p - guide_q)^2 / 2 sigma_range^2): cells whose march radiance per unit
+    opacity differs (a sunlit rim next to a shadowed body) do not mix. 0 where no opacity."""
     r = max(1, int(math.ceil(3.0 * sigma)))
-    x = np.arange(-r, r + 1, dtype=np.float64)
-    w = np.exp(-0.5 * (x / sigma) ** 2)
-    w /= w.sum()
-    out = np.asarray(a, dtype=np.float64)
-    for axis in (0, 1):
-        padded = np.pad(out, [(r, r) if ax == axis else (0, 0) for ax in (0, 1)])
-        n = out.shape[axis]
-        out = sum(w[i] * np.take(padded, np.arange(i, i + n), axis=axis) for i in range(2 * r + 1))
-    return out.astype(np.float32)
+    rows, cols = ms.shape
+    pm, pa, pg = (np.pad(np.asarray(x, dtype=np.float64), r) for x in (ms, alpha, guide))
+    g = np.asarray(guide, dtype=np.float64)
+    num = np.zeros((rows, cols))
+    den = np.zeros((rows, cols))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
+            w = math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
+                -0.5 * ((pg[window] - g) / sigma_range) ** 2)
+            num += w * pm[window]
+            den += w * pa[window]
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 1e-9).astype(np.float32)
 
 
 def _bilinear_rows_cols(a: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
