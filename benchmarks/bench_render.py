@@ -147,8 +147,14 @@ def accuracy(args, variant: str) -> list[dict]:
     rows = []
     volumes = make_volumes()
     for scene, (density, grid) in volumes.items():
+        if args.scenes and scene not in args.scenes:
+            continue
         spp = args.reference_spp.get(scene, 64)
         for view, (camera, sun) in views(density, grid).items():
+            if args.cached_only and not all(
+                    (Path(args.cache) / f"{scene}_{view}_{camera.width}x{camera.height}_spp{spp}_d{MAX_DEPTH}_s{s}.npy")
+                    .exists() for s in (1, 2)):
+                continue
             halves = reference_halves(Path(args.cache), scene, view, density, grid, camera, sun, spp, variant)
             mask = cloud_mask(density, grid, camera)
             row = {"scene": scene, "view": view, "size": [camera.width, camera.height],
@@ -265,10 +271,13 @@ def main() -> int:
     parser.add_argument("--only", choices=("timing", "accuracy", "antialiasing"), default=None)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--no-equal-error", dest="equal_error", action="store_false")
+    parser.add_argument("--cached-only", action="store_true", help="skip views whose Mitsuba halves are not cached")
+    parser.add_argument("--scenes", default="", help="comma-separated subset of validation,primitive,fig6")
     parser.add_argument("--reference-spp", default="validation=128,primitive=64,fig6=32",
                         help="samples per half per scene, e.g. validation=128,primitive=64,fig6=32")
     args = parser.parse_args()
     args.reference_spp = {k: int(v) for k, v in (item.split("=") for item in args.reference_spp.split(","))}
+    args.scenes = [name for name in args.scenes.split(",") if name]
     from cumuliform.render.mitsuba_reference import choose_variant
 
     result: dict = {"benchmark": "render", "threads": numba.get_num_threads()}

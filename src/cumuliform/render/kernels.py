@@ -423,7 +423,8 @@ def _hg(c, g):
 @njit(cache=True, fastmath=True)
 def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ,
            brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
-           g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance):
+           g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,
+           ground_a, ground_b):
     """(r, g, b, transmittance through the grid) along one unit-direction ray; ``u`` in [0, 1) offsets its step
     lattice; ``phase`` is a scratch array of the octaves' phase values."""
     nz, ny, nx = density.shape
@@ -547,7 +548,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             gx = ox + t_ground * dx
             gy = oy + t_ground * dy
             gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h,
-                                       sun_dir, amb_k, oct_a, oct_b)
+                                       sun_dir, amb_k, ground_a, ground_b)
             r += trans * ground_albedo[0] * INV_PI * (sun_irr[0] * gsun + math.pi * sky_rad[0] * gsky)
             g += trans * ground_albedo[1] * INV_PI * (sun_irr[1] * gsun + math.pi * sky_rad[1] * gsky)
             b += trans * ground_albedo[2] * INV_PI * (sun_irr[2] * gsun + math.pi * sky_rad[2] * gsky)
@@ -563,7 +564,7 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                   cam_pos, forward, right, true_up, tan_half, width, height, supersample,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                   albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
-                  step, jitter, seed, min_transmittance, pixels, out, alpha):
+                  step, jitter, seed, min_transmittance, pixels, out, alpha, ground_a, ground_b):
     """Ray-march the pixels ``pixels`` (flat indices row * width + col); writes their linear RGB radiance into
     ``out`` (height, width, 3) float32.
 
@@ -577,7 +578,8 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
     to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly. Each pixel averages
     ``supersample`` x ``supersample`` rays through the centres of a regular grid of sub-pixels (a box filter).
     ``alpha`` (height, width) float32 receives each pixel's opacity, 1 - transmittance through the grid (before
-    the ground or the sky), averaged like the radiance.
+    the ground or the sky), averaged like the radiance. ``ground_a``, ``ground_b``: the octaves of the sunlight
+    reaching the ground through the cloud (``_ms_transmittance``), separate from the sun term's.
     """
     aspect = width / height
     n_oct = oct_a.shape[0]
@@ -604,7 +606,7 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                                         density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick,
                                         origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                                         albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k,
-                                        use_ambient, step, min_transmittance)
+                                        use_ambient, step, min_transmittance, ground_a, ground_b)
                     r += rr
                     g += gg
                     b += bb

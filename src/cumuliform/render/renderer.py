@@ -12,9 +12,11 @@ Two shadings share one integrator (emission-absorption along each camera ray, ac
         J = E_sun * sum_{o < N} a^o p(cos; c^o g) exp(-b^o tau_sun)                  (sun, octaves)
             + 1/2 L_sky exp(-k tau_up) + 1/2 L_below exp(-k tau_down)                  (ambient)
 
-    ``p`` is the two-lobe Henyey-Greenstein phase function; the octave sum (Wrenninge et al., "Oz: The Great and
-    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering; ``N = 1`` (``multiple_scattering=False``) is
-    exact single scattering of the sun. ``tau_up``/``tau_down``: optical depth straight up/down to the grid's
+    ``p`` is the two-lobe Henyey-Greenstein phase function. By default (``ms_model="path"``) the march keeps
+    ``N = 1``, exact single scattering of the sun, and the sun's multiply scattered light is path-traced on cells
+    of at most ``ms_pixels`` and added per pixel in proportion to its opacity (``cumuliform.render.scatter``;
+    docs/rendering.md section 4.1). ``ms_model="octaves"``: the octave sum (Wrenninge et al., "Oz: The Great and
+    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering in the march instead. ``tau_up``/``tau_down``: optical depth straight up/down to the grid's
     boundary; ``L_below``: the lit ground's radiance under the column (or the sky without a ground).
 ``"paper"``
     Abdukadir et al. section 6.3: emission-absorption volume rendering with primary (single) scattering of light
@@ -318,6 +320,12 @@ def render(
     o = np.arange(n_oct, dtype=np.float64)
     oct_a = settings.octave_scattering ** o
     oct_b = settings.octave_extinction ** o
+    # sunlight on the ground under a cloud: the octave-summed transmittance whenever multiple scattering is on
+    # (the path tracer does not follow light to the ground), so thick clouds' shadows are not black
+    g_oct = np.arange(settings.octaves if shading == "physical" and settings.multiple_scattering else 1,
+                      dtype=np.float64)
+    ground_a = settings.octave_scattering ** g_oct
+    ground_b = settings.octave_extinction ** g_oct
     oct_c = settings.octave_phase ** o
 
     sun_dir = np.array(sun.direction if sun is not None else (0.0, 0.0, 1.0), dtype=np.float64)
@@ -338,7 +346,7 @@ def render(
             tau_up = np.zeros((1, 1, 1), dtype=np.float32)
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
         below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, sun_irr, sky_rad,
-                                       ground_albedo, ground is not None, amb_k, oct_a, oct_b)
+                                       ground_albedo, ground is not None, amb_k, ground_a, ground_b)
         occ = kernels.occupancy(d, kernels.BRICK)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
@@ -352,6 +360,7 @@ def render(
                 sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
                 settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
                 use_ambient, step, jitter, settings.seed, settings.min_transmittance, pixels, out, alpha,
+                ground_a, ground_b,
             )
 
         march(np.arange(camera.width * camera.height, dtype=np.int64), settings.supersample)
