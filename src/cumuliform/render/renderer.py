@@ -47,7 +47,7 @@ __all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADI
 
 SHADINGS = ("physical", "paper")
 MS_MODELS = ("path", "octaves")
-MS_FILTER_RANGE = 0.5
+MS_FILTER_RANGE = 2.0
 """Range (natural log of the march's radiance per unit opacity) of the multiple-scattering filter's guide."""
 ANTIALIAS_SUPERSAMPLE = 2
 """Rays per axis where ``antialias`` marches a pixel again: 2 x 2 reached 4.3 % of 4 x 4 supersampling on fig5 at
