@@ -12,9 +12,11 @@ Two shadings share one integrator (emission-absorption along each camera ray, ac
         J = E_sun * sum_{o < N} a^o p(cos; c^o g) exp(-b^o tau_sun)                  (sun, octaves)
             + 1/2 L_sky exp(-k tau_up) + 1/2 L_below exp(-k tau_down)                  (ambient)
 
-    ``p`` is the two-lobe Henyey-Greenstein phase function; the octave sum (Wrenninge et al., "Oz: The Great and
-    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering; ``N = 1`` (``multiple_scattering=False``) is
-    exact single scattering of the sun. ``tau_up``/``tau_down``: optical depth straight up/down to the grid's
+    ``p`` is the two-lobe Henyey-Greenstein phase function. By default (``ms_model="path"``) the march keeps
+    ``N = 1``, exact single scattering of the sun, and the sun's multiply scattered light is path-traced on cells
+    of at most ``ms_pixels`` and added per pixel in proportion to its opacity (``cumuliform.render.scatter``;
+    docs/rendering.md section 4.1). ``ms_model="octaves"``: the octave sum (Wrenninge et al., "Oz: The Great and
+    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering in the march instead. ``tau_up``/``tau_down``: optical depth straight up/down to the grid's
     boundary; ``L_below``: the lit ground's radiance under the column (or the sky without a ground).
 ``"paper"``
     Abdukadir et al. section 6.3: emission-absorption volume rendering with primary (single) scattering of light
@@ -36,14 +38,20 @@ from typing import Literal
 import numba
 import numpy as np
 
-from cumuliform.render import kernels
+from cumuliform.render import kernels, scatter
 from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun
 from cumuliform.validation import as_int, as_real, as_seed
 
-__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADINGS", "EXTINCTION_PER_QC"]
+__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADINGS", "MS_MODELS", "EXTINCTION_PER_QC"]
 
 SHADINGS = ("physical", "paper")
+MS_MODELS = ("path", "octaves")
+MS_FILTER_RANGE = 2.0
+"""Range (natural log of the march's radiance per unit opacity) of the multiple-scattering filter's guide."""
+ANTIALIAS_SUPERSAMPLE = 2
+"""Rays per axis where ``antialias`` marches a pixel again: 2 x 2 reached 4.3 % of 4 x 4 supersampling on fig5 at
+160 x 90 for half a ray more per pixel, where 3 x 3 reached 5.5 % and 4 x 4 6.2 % (fewer pixels fit the budget)."""
 
 EXTINCTION_PER_QC = 100.0
 """Default extinction (1/m) per unit cloud-water mixing ratio (kg/kg): sigma_t = 100 q_c, so q_c = 0.5 g/kg gives
@@ -71,7 +79,26 @@ class RenderSettings:
     back_weight: float = 0.2
     """Weight w of the back lobe: p = (1 - w) HG(g_forward) + w HG(g_back); in [0, 1]."""
     multiple_scattering: bool = True
-    """Approximate multiple scattering by octaves; False: single scattering only (``octaves`` ignored)."""
+    """Add the sun's multiply scattered light (``ms_model``); False: single scattering only."""
+    ms_model: Literal["path", "octaves"] = "path"
+    """``"path"``: path-traced (``cumuliform.render.scatter``: within a few per cent of Mitsuba's multiple
+    scattering, docs/rendering.md); ``"octaves"``: the octave approximation (fast, about half as bright as a path
+    tracer on thick clouds)."""
+    ms_samples: int = 128
+    """``"path"``: paths per multiple-scattering cell (1..65536), fewer where ``ms_paths`` runs out; the noise
+    falls as 1/sqrt(samples)."""
+    ms_paths: int = 200_000
+    """``"path"``: the most paths per image (>= 1): a time budget (about a second here for a frame of thick
+    clouds). Cells with cloud share it; each gets min(ms_samples, ms_paths // cells with cloud), at least one."""
+    ms_pixels: int = 20000
+    """``"path"``: the most multiple-scattering cells per image (>= 1): larger images trace one cell per block of
+    n x n pixels, n the smallest that fits, and interpolate (multiply scattered light is smooth)."""
+    ms_delta_m: bool = True
+    """``"path"``: walk the delta-M-scaled medium from the third scattering on (2-3x less variance, within 1 % on
+    the validation views); False: the exact estimator (a reference)."""
+    ms_filter: float = 1.0
+    """``"path"``: standard deviation (cells) of a Gaussian that smooths the multiple scattering per unit opacity
+    (0: none; 0..8)."""
     octaves: int = 8
     """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
     tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
@@ -89,7 +116,12 @@ class RenderSettings:
     """Camera-ray step, in voxels (0.05..4)."""
     supersample: int = 1
     """Each pixel averages supersample^2 rays on a regular sub-pixel grid (a box filter, like Mitsuba's ``box``
-    pixel filter); 1: one ray through the pixel centre. 1..8."""
+    pixel filter); 1: one ray through the pixel centre, plus ``antialias``. 1..8."""
+    antialias: bool = True
+    """With supersample 1: march the pixels that differ most from a neighbour again with 2 x 2 rays (adaptive
+    supersampling of silhouettes and shadow edges)."""
+    antialias_budget: float = 0.5
+    """Extra rays of ``antialias``, as a fraction of one ray per pixel (0..8): 0.5 costs at most 1.5x."""
     jitter: bool = True
     """Offset each pixel's step lattice by a hashed random fraction of a step (no banding; deterministic)."""
     seed: int = 0
@@ -109,6 +141,15 @@ class RenderSettings:
         if not isinstance(self.multiple_scattering, (bool, np.bool_)):
             raise ValueError(f"settings.multiple_scattering must be a bool, got {self.multiple_scattering!r}")
         s(self, "multiple_scattering", bool(self.multiple_scattering))
+        if self.ms_model not in MS_MODELS:
+            raise ValueError(f"settings.ms_model must be one of {MS_MODELS}, got {self.ms_model!r}")
+        s(self, "ms_samples", as_int("settings.ms_samples", self.ms_samples, 1, 65536))
+        s(self, "ms_pixels", as_int("settings.ms_pixels", self.ms_pixels, 1))
+        s(self, "ms_paths", as_int("settings.ms_paths", self.ms_paths, 1))
+        s(self, "ms_filter", as_real("settings.ms_filter", self.ms_filter, 0.0, 8.0))
+        if not isinstance(self.ms_delta_m, (bool, np.bool_)):
+            raise ValueError(f"settings.ms_delta_m must be a bool, got {self.ms_delta_m!r}")
+        s(self, "ms_delta_m", bool(self.ms_delta_m))
         s(self, "octaves", as_int("settings.octaves", self.octaves, 1, 16))
         s(self, "octave_scattering", as_real("settings.octave_scattering", self.octave_scattering, 1e-6, 1.0))
         s(self, "octave_extinction", as_real("settings.octave_extinction", self.octave_extinction, 1e-6, 1.0))
@@ -116,6 +157,10 @@ class RenderSettings:
         s(self, "ambient_attenuation", as_real("settings.ambient_attenuation", self.ambient_attenuation, 0.0, 1e3))
         s(self, "step_voxels", as_real("settings.step_voxels", self.step_voxels, 0.05, 4.0))
         s(self, "supersample", as_int("settings.supersample", self.supersample, 1, 8))
+        if not isinstance(self.antialias, (bool, np.bool_)):
+            raise ValueError(f"settings.antialias must be a bool, got {self.antialias!r}")
+        s(self, "antialias", bool(self.antialias))
+        s(self, "antialias_budget", as_real("settings.antialias_budget", self.antialias_budget, 0.0, 8.0))
         if not isinstance(self.jitter, (bool, np.bool_)):
             raise ValueError(f"settings.jitter must be a bool, got {self.jitter!r}")
         s(self, "jitter", bool(self.jitter))
@@ -267,7 +312,7 @@ def render(
         step = h
         jitter = False
     else:
-        n_oct = settings.octaves if settings.multiple_scattering else 1
+        n_oct = settings.octaves if settings.multiple_scattering and settings.ms_model == "octaves" else 1
         g_f, g_b, w_b = settings.g_forward, settings.g_back, settings.back_weight
         amb_k = settings.ambient_attenuation
         step = settings.step_voxels * h
@@ -275,6 +320,12 @@ def render(
     o = np.arange(n_oct, dtype=np.float64)
     oct_a = settings.octave_scattering ** o
     oct_b = settings.octave_extinction ** o
+    # sunlight on the ground under a cloud: the octave-summed transmittance whenever multiple scattering is on
+    # (the path tracer does not follow light to the ground), so thick clouds' shadows are not black
+    g_oct = np.arange(settings.octaves if shading == "physical" and settings.multiple_scattering else 1,
+                      dtype=np.float64)
+    ground_a = settings.octave_scattering ** g_oct
+    ground_b = settings.octave_extinction ** g_oct
     oct_c = settings.octave_phase ** o
 
     sun_dir = np.array(sun.direction if sun is not None else (0.0, 0.0, 1.0), dtype=np.float64)
@@ -295,17 +346,133 @@ def render(
             tau_up = np.zeros((1, 1, 1), dtype=np.float32)
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
         below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, sun_irr, sky_rad,
-                                       ground_albedo, ground is not None, amb_k, oct_a, oct_b)
+                                       ground_albedo, ground is not None, amb_k, ground_a, ground_b)
         occ = kernels.occupancy(d, kernels.BRICK)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
-        kernels.render_kernel(
-            d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
-            camera.position.astype(np.float64), forward, right, true_up,
-            math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, settings.supersample,
-            sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
-            settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
-            use_ambient,
-            step, jitter, settings.seed, settings.min_transmittance, out,
-        )
+        alpha = np.empty((camera.height, camera.width), dtype=np.float32)
+
+        def march(pixels: np.ndarray, supersample: int) -> None:
+            kernels.render_kernel(
+                d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
+                camera.position.astype(np.float64), forward, right, true_up,
+                math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, supersample,
+                sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
+                settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
+                use_ambient, step, jitter, settings.seed, settings.min_transmittance, pixels, out, alpha,
+                ground_a, ground_b,
+            )
+
+        march(np.arange(camera.width * camera.height, dtype=np.int64), settings.supersample)
+        if shading == "physical" and settings.antialias and settings.supersample == 1:
+            edges = _edge_pixels(out, settings.antialias_budget, ANTIALIAS_SUPERSAMPLE)
+            if edges.size:
+                march(edges, ANTIALIAS_SUPERSAMPLE)
+        if (shading == "physical" and settings.multiple_scattering and settings.ms_model == "path"
+                and sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0):
+            ms = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha, out)
+            out += ms[..., None] * sun_irr.astype(np.float32)[None, None, :]
     return out
+
+
+def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
+    """Flat indices of the pixels to march again with n x n rays: those whose radiance differs most from a
+    neighbour's (the largest absolute difference over the 8 neighbours, summed over the channels), at most
+    ``budget * pixels / n^2`` of them, and only those above 1 % of the image's brightest radiance (a smooth image
+    costs nothing extra). Ties keep the lower index, so the choice does not depend on anything but the image."""
+    lum = image.sum(axis=2, dtype=np.float64)
+    padded = np.pad(lum, 1, mode="edge")
+    h, w = lum.shape
+    contrast = np.zeros_like(lum)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                np.maximum(contrast, np.abs(padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] - lum), out=contrast)
+    flat = contrast.reshape(-1)
+    limit = int(budget * flat.size / (n * n))
+    candidates = np.flatnonzero(flat > 0.01 * max(float(lum.max()), 1e-30))
+    if limit <= 0 or candidates.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(-flat[candidates], kind="stable")[:limit]
+    return np.sort(candidates[order]).astype(np.int64)
+
+
+def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
+                 origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, settings: RenderSettings,
+                 alpha: np.ndarray, march: np.ndarray) -> np.ndarray:
+    """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
+    of n x n pixels, smoothed per unit opacity by a cross-bilateral filter guided by the march's (noise-free)
+    radiance per unit opacity (``_bilateral``), then per pixel its opacity times the bilinear interpolation of the
+    cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march)."""
+    height, width = alpha.shape
+    block = max(1, math.ceil(math.sqrt(width * height / settings.ms_pixels)))
+    rows, cols = -(-height // block), -(-width // block)
+    pad = np.zeros((rows * block, cols * block), dtype=np.float32)
+    pad[:height, :width] = alpha
+    cells = pad.reshape(rows, block, cols, block)
+    occupied = (cells.max(axis=(1, 3)) > 0.0).astype(np.uint8)
+    if settings.ms_delta_m:
+        f, albedo_s, g_forward_s, back_weight_s = scatter.delta_m(settings.albedo, settings.g_forward,
+                                                                  settings.g_back, settings.back_weight)
+    else:  # the unscaled medium: every vertex exact
+        f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
+    maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
+    forward, right, true_up = camera.basis()
+    ms = np.empty((rows, cols), dtype=np.float32)
+    samples = max(1, min(settings.ms_samples, settings.ms_paths // max(1, int(occupied.sum()))))
+    scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
+                      settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
+                      back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
+                      math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
+                      settings.seed, occupied, ms)
+    # cell opacity: the mean over the cell's pixels inside the image
+    inside = np.zeros_like(pad)
+    inside[:height, :width] = 1.0
+    cell_alpha = cells.sum(axis=(1, 3)) / inside.reshape(rows, block, cols, block).sum(axis=(1, 3))
+    if settings.ms_filter > 0.0:
+        lum = np.zeros_like(pad)
+        lum[:height, :width] = march.sum(axis=2)
+        cell_lum = lum.reshape(rows, block, cols, block).sum(axis=(1, 3)) / inside.reshape(
+            rows, block, cols, block).sum(axis=(1, 3))
+        guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
+        per_alpha = _bilateral(ms, cell_alpha, guide, settings.ms_filter, MS_FILTER_RANGE)
+    else:
+        per_alpha = np.divide(ms, cell_alpha, out=np.zeros_like(ms), where=cell_alpha > 1e-6)
+    if block == 1:
+        return alpha * per_alpha
+    v = (np.arange(height) + 0.5) / block - 0.5
+    u = (np.arange(width) + 0.5) / block - 0.5
+    return alpha * _bilinear_rows_cols(per_alpha, v, u)
+
+
+def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, sigma_range: float) -> np.ndarray:
+    """Multiple scattering per unit opacity, smoothed: sum w ms / sum w alpha over a (6 sigma + 1)^2 window, with
+    w = exp(-d^2 / 2 sigma^2) exp(-(guide_p - guide_q)^2 / 2 sigma_range^2): cells whose march radiance per unit
+    opacity differs (a sunlit rim next to a shadowed body) do not mix. 0 where no opacity."""
+    r = max(1, int(math.ceil(3.0 * sigma)))
+    rows, cols = ms.shape
+    pm, pa, pg = (np.pad(np.asarray(x, dtype=np.float64), r) for x in (ms, alpha, guide))
+    g = np.asarray(guide, dtype=np.float64)
+    num = np.zeros((rows, cols))
+    den = np.zeros((rows, cols))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
+            w = math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
+                -0.5 * ((pg[window] - g) / sigma_range) ** 2)
+            num += w * pm[window]
+            den += w * pa[window]
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 1e-9).astype(np.float32)
+
+
+def _bilinear_rows_cols(a: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """a sampled bilinearly at every (v[i], u[j]) (cell-centre coordinates, clamped to the edge cells)."""
+    def axis(c: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c = np.clip(c, 0.0, n - 1.0)
+        i0 = np.minimum(np.floor(c).astype(np.int64), max(n - 2, 0))
+        return i0, np.minimum(i0 + 1, n - 1), (c - i0).astype(np.float32)
+    r0, r1, fr = axis(v, a.shape[0])
+    c0, c1, fc = axis(u, a.shape[1])
+    top = a[r0][:, c0] * (1 - fc) + a[r0][:, c1] * fc
+    bottom = a[r1][:, c0] * (1 - fc) + a[r1][:, c1] * fc
+    return (top * (1 - fr)[:, None] + bottom * fr[:, None]).astype(np.float32)
