@@ -34,7 +34,7 @@ import numpy as np
 
 from cumuliform.render import Camera, Ground, RenderSettings, Sky, Sun, render
 from cumuliform.render.camera import content_bounds
-from cumuliform.volume import GridSpec
+from cumuliform.grid import GridSpec
 
 SUN_SIDE = (-0.5, -0.4, 0.75)
 """Toward the sun for the side and below views: from the camera's left, in front of the cloud, 49 degrees up."""
@@ -47,7 +47,7 @@ MAX_DEPTH = 512
 def make_volumes() -> dict[str, tuple[np.ndarray, GridSpec]]:
     """The benchmark's clouds, (density (nz, ny, nx) kg/kg, grid), each cropped to its non-zero voxels plus one:
 
-    * ``validation``: ``mitsuba_reference.ValidationScene`` (64^3 voxels of 10 m, up to 0.12 /m);
+    * ``validation``: ``cumuliform.testing.ValidationScene`` (64^3 voxels of 10 m, up to 0.12 /m);
     * ``primitive``: the default primitive's last frame, its particles splatted on a grid of the primitive's
       particle spacing (50 m) with weights water x spacing^3 (``volume.particle_weights`` for R = 1): about
       0.9 x 0.9 x 2.6 km, up to 0.3 /m;
@@ -57,12 +57,13 @@ def make_volumes() -> dict[str, tuple[np.ndarray, GridSpec]]:
     The only place that builds volumes from the simulation's API (which is changing)."""
     from cumuliform import default_primitive
     from cumuliform.hybrid import HybridSimulation
-    from cumuliform.render.mitsuba_reference import ValidationScene
+    from cumuliform.testing import ValidationScene
     from cumuliform.scene import load_scene
-    from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density, splat
+    from cumuliform.frames import simulation_grid
+    from cumuliform.volume import splat, step_density
 
     v = ValidationScene()
-    out = {"validation": (v.density, GridSpec(origin=tuple(v.origin), voxel_size=v.voxel_size, shape=v.shape))}
+    out = {"validation": (v.density, v.grid)}
     primitive = default_primitive()
     last = primitive.n_frames - 1
     positions, water = primitive.frame_positions(last), primitive.frame_cloud_water(last)
@@ -71,8 +72,8 @@ def make_volumes() -> dict[str, tuple[np.ndarray, GridSpec]]:
     grid = GridSpec.from_bounds(positions[cloudy].min(0), positions[cloudy].max(0), voxel_size=spacing)
     out["primitive"] = _crop(splat(positions, (water * spacing**3).astype(np.float32), grid), grid)
     sim = HybridSimulation.build(load_scene("fig6"))
-    grid = animation_grid(sim, [sim.steps])
-    out["fig6"] = _crop(frame_density(sim, sim.steps, grid, ceiling=cloud_water_ceiling(sim)).density, grid)
+    grid = simulation_grid(sim, [sim.steps], sim.scene.render.max_voxels)
+    out["fig6"] = _crop(step_density(sim.step(sim.steps), grid, ceiling=sim.max_cloud_water()).density, grid)
     return out
 
 
@@ -142,7 +143,8 @@ def best_of(repeat: int, work) -> tuple[float, object]:
 
 
 def accuracy(args, variant: str) -> list[dict]:
-    from cumuliform.render.mitsuba_reference import cloud_error, render_mitsuba
+    from cumuliform.render.mitsuba_reference import render_mitsuba
+    from cumuliform.testing import cloud_error
 
     rows = []
     volumes = make_volumes()

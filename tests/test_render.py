@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cumuliform.render import (
-    Camera, Ground, RenderSettings, Sky, Sun, henyey_greenstein, isotropic, relative_rmse, render,
+    Camera, Ground, RenderSettings, Sky, Sun, henyey_greenstein, isotropic, render,
     sun_optical_depth, tonemap, tonemap_float, two_lobe_hg,
 )
 from cumuliform.render import kernels
@@ -18,13 +18,8 @@ from cumuliform.render.renderer import _sweep
 from cumuliform.render.tonemap import aces_filmic, srgb_encode
 
 
-class Grid:
-    """A stand-in for cumuliform.volume.GridSpec: anything with origin, voxel_size (and shape) will do."""
-
-    def __init__(self, origin, voxel_size, shape):
-        self.origin = np.asarray(origin, dtype=np.float64)
-        self.voxel_size = float(voxel_size)
-        self.shape = tuple(shape)
+from cumuliform.grid import GridSpec as Grid  # noqa: E402 (the one grid type)
+from cumuliform.testing import relative_rmse  # noqa: E402
 
 
 def blobs(shape=(24, 28, 32), centres=((0.45, 0.5, 0.5, 0.3, 1e-3), (0.6, 0.3, 0.7, 0.2, 6e-4))):
@@ -374,9 +369,7 @@ def _good():
         (lambda d, g, c: (np.where(d > 0, np.nan, d), g, c), "density must be finite"),
         (lambda d, g, c: (np.zeros((0, 8, 8), np.float32), g, c), "density must have at least one voxel"),
         (lambda d, g, c: (d, Grid((0, 0, 100), 10.0, (8, 8, 9)), c), "grid shape"),
-        (lambda d, g, c: (d, Grid((0, 0, 100), 0.0, d.shape), c), "voxel_size"),
-        (lambda d, g, c: (d, Grid((0, 0), 10.0, d.shape), c), "grid origin"),
-        (lambda d, g, c: (d, "grid", c), "grid must have origin and voxel_size"),
+        (lambda d, g, c: (d, "grid", c), "grid must be a cumuliform.grid.GridSpec"),
         (lambda d, g, c: (d, g, "camera"), "camera must be"),
     ],
 )
@@ -418,11 +411,10 @@ def test_bad_settings_lights_and_cameras_raise_value_errors():
         tonemap(np.zeros(3), exposure=-1.0)
 
 
-def test_plain_origin_voxel_size_pair_is_accepted():
+def test_only_the_one_grid_type_places_a_density():
     d, g, c = _good()
-    a = render(d, g, c, Sun(), Sky(), Ground())
-    b = render(d, (g.origin, g.voxel_size), c, Sun(), Sky(), Ground())
-    assert a.tobytes() == b.tobytes()
+    with pytest.raises(ValueError, match="GridSpec"):
+        render(d, (g.origin, g.voxel_size), c, Sun(), Sky(), Ground())
 
 
 def test_supersampling_averages_sub_pixel_rays():
@@ -462,7 +454,7 @@ def test_antialiasing_approaches_4x4_supersampling_at_half_a_ray_more():
     voxels of 100 m: clouds a few pixels across, every cloud pixel an edge): one ray per pixel is 8.6 % (relative
     RMSE) from a 4 x 4 supersampled image, the default 5.9 %, for at most 0.5 extra rays per pixel. (fig5's last
     step at 160 x 90: 7.4 % and 4.3 %, benchmarks/RESULTS.md.)"""
-    from cumuliform.render.benchmark import synthetic_cumulus_field
+    from cumuliform.testing import synthetic_cumulus_field
     from cumuliform.render.renderer import ANTIALIAS_SUPERSAMPLE, _edge_pixels
 
     d, grid = synthetic_cumulus_field(shape=(32, 64, 64), voxel_size=100.0, clouds=10, seed=2)

@@ -25,9 +25,8 @@ import numpy as np
 import pytest
 
 from cumuliform.render import RenderSettings, Sky, render
-from cumuliform.render.mitsuba_reference import (
-    ValidationScene, choose_variant, cloud_error, error_vs_reference, render_mitsuba,
-)
+from cumuliform.render.mitsuba_reference import choose_variant, render_mitsuba
+from cumuliform.testing import ValidationScene, cloud_error, error_vs_reference
 
 try:
     import mitsuba  # noqa: F401  (the reference renderer; the test extra pins it)
@@ -56,7 +55,7 @@ def variant():
 
 def _halves(scene, camera, variant, max_depth, spp, settings):
     return tuple(
-        render_mitsuba(scene.density, scene, camera, scene.sun, settings, max_depth=max_depth, spp=spp, seed=seed,
+        render_mitsuba(scene.density, scene.grid, camera, scene.sun, settings, max_depth=max_depth, spp=spp, seed=seed,
                        variant=variant)
         for seed in (1, 2)
     )
@@ -69,7 +68,7 @@ def test_single_scattering_matches_mitsuba(scene, variant, view, spp):
     t = time.perf_counter()
     halves = _halves(scene, camera, variant, 2, spp, settings)
     t_mitsuba = time.perf_counter() - t
-    image = render(scene.density, scene, camera, scene.sun, None, None, settings=settings)
+    image = render(scene.density, scene.grid, camera, scene.sun, None, None, settings=settings)
     ref = 0.5 * (halves[0] + halves[1])
     err = error_vs_reference(image, halves, EXPOSURE_SINGLE)
     print(f"\n{view}: Mitsuba {variant} 2 x {spp} spp in {t_mitsuba:.1f} s; relative RMSE after the tone map: "
@@ -100,13 +99,13 @@ def test_multiple_scattering_matches_mitsuba(variant):
     pixel here, makes the corrected error itself uncertain by a few per cent), and under the octaves' error."""
     scene = thick_cloud()
     camera = scene.camera("side", 48, 48)
-    halves = tuple(render_mitsuba(scene.density, scene, camera, scene.sun, RenderSettings(), max_depth=256,
+    halves = tuple(render_mitsuba(scene.density, scene.grid, camera, scene.sun, RenderSettings(), max_depth=256,
                                   spp=32, seed=seed, variant=variant) for seed in (1, 2))
-    opacity = 1.0 - render(scene.density, scene, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
+    opacity = 1.0 - render(scene.density, scene.grid, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
                            settings=RenderSettings(albedo=0.0, supersample=4, min_transmittance=0.0))[..., 0]
     mask = opacity > 0.05
-    image = render(scene.density, scene, camera, scene.sun, None, None)
-    octaves = render(scene.density, scene, camera, scene.sun, None, None, settings=RenderSettings(ms_model="octaves"))
+    image = render(scene.density, scene.grid, camera, scene.sun, None, None)
+    octaves = render(scene.density, scene.grid, camera, scene.sun, None, None, settings=RenderSettings(ms_model="octaves"))
     err = cloud_error(image, halves, mask)
     err_octaves = cloud_error(octaves, halves, mask)
     print(f"\nmultiple scattering, Mitsuba {variant} max_depth 256, 2 x 32 spp at 48 x 48: "

@@ -9,7 +9,7 @@ Public API::
     png = tonemap(hdr, exposure=1.0)                                               # uint8 sRGB
 
 ``density`` is the (nz, ny, nx) cloud-water mixing ratio in kg/kg on a regular grid with cubic voxels (``grid``:
-``cumuliform.volume.GridSpec`` or any object with ``origin`` and ``voxel_size``), world z up, ground at z = 0.
+``cumuliform.grid.GridSpec``), world z up, ground at z = 0.
 The model, its parameters and its validation against Mitsuba 3 are in docs/rendering.md.
 """
 
@@ -24,20 +24,5 @@ from cumuliform.render.tonemap import tonemap, tonemap_float
 __all__ = [
     "Camera", "VIEWS", "content_bounds", "Sun", "Sky", "Ground", "sun_direction", "RenderSettings", "render",
     "sun_optical_depth", "grid_frame", "SHADINGS", "EXTINCTION_PER_QC", "tonemap", "tonemap_float",
-    "henyey_greenstein", "two_lobe_hg", "isotropic", "relative_rmse",
+    "henyey_greenstein", "two_lobe_hg", "isotropic",
 ]
-
-
-def relative_rmse(image, reference) -> float:
-    """RMSE of ``image`` against ``reference`` divided by the mean of ``reference`` (any equal-shape arrays;
-    the validation uses tone-mapped [0, 1] values)."""
-    import numpy as np
-
-    a = np.asarray(image, dtype=np.float64)
-    b = np.asarray(reference, dtype=np.float64)
-    if a.shape != b.shape:
-        raise ValueError(f"image shape {a.shape} does not match reference shape {b.shape}")
-    mean = float(b.mean())
-    if mean <= 0.0:
-        raise ValueError("reference must have a positive mean")
-    return float(np.sqrt(np.mean((a - b) ** 2)) / mean)

@@ -38,6 +38,7 @@ from typing import Literal
 import numba
 import numpy as np
 
+from cumuliform.grid import GridSpec
 from cumuliform.render import kernels, scatter
 from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun
@@ -176,32 +177,13 @@ class RenderSettings:
         return replace(self, **changes)
 
 
-def grid_frame(grid: object, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, float]:
-    """``(origin (3,), voxel_size)`` of ``grid``: any object with ``origin`` and ``voxel_size`` attributes (such as
-    ``cumuliform.volume.GridSpec``) or an ``(origin, voxel_size)`` pair. If the object has a ``shape`` it must
-    equal ``shape``."""
-    if hasattr(grid, "origin") and hasattr(grid, "voxel_size"):
-        origin, size = getattr(grid, "origin"), getattr(grid, "voxel_size")
-        gshape = getattr(grid, "shape", None)
-        if gshape is not None and shape is not None and tuple(int(n) for n in gshape) != tuple(shape):
-            raise ValueError(f"grid shape {tuple(gshape)} does not match density shape {tuple(shape)} (nz, ny, nx)")
-    else:
-        try:
-            origin, size = grid  # type: ignore[misc]
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"grid must have origin and voxel_size attributes or be an (origin, voxel_size) pair, got {grid!r}"
-            ) from None
-    try:
-        o = np.array(origin, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        o = np.zeros(0)
-    if o.shape != (3,) or not np.isfinite(o).all():
-        raise ValueError(f"grid origin must be three finite numbers (x, y, z), got {origin!r}")
-    h = as_real("grid voxel_size", size, 0.0, math.inf)
-    if h <= 0.0:
-        raise ValueError(f"grid voxel_size must be > 0 metres, got {h!r}")
-    return o, h
+def grid_frame(grid: GridSpec, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, float]:
+    """``(origin (3,), voxel_size)`` of ``grid``, whose shape must be the density's."""
+    if not isinstance(grid, GridSpec):
+        raise ValueError(f"grid must be a cumuliform.grid.GridSpec, got {type(grid).__name__}")
+    if shape is not None and grid.shape != tuple(shape):
+        raise ValueError(f"grid shape {grid.shape} does not match density shape {tuple(shape)} (nz, ny, nx)")
+    return grid.origin.copy(), grid.voxel_size
 
 
 def _check_density(density: object) -> np.ndarray:
@@ -282,8 +264,7 @@ def render(
     """Linear HDR radiance, float32 (camera.height, camera.width, 3).
 
     density: (nz, ny, nx) cloud-water mixing ratio q_c in kg/kg, >= 0, indexed [z, y, x].
-    grid:    ``GridSpec`` or anything with ``origin`` (world min corner of voxel [0, 0, 0], metres) and
-             ``voxel_size`` (metres); or an ``(origin, voxel_size)`` pair.
+    grid:    the ``cumuliform.grid.GridSpec`` of the density.
     camera:  a ``Camera``.
     sun, sky, ground: the lights; None leaves one out (no sun: no direct light; no sky: black background and no
              ambient; no ground: rays and ambient from below see the sky).
