@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 from numba import njit, prange
+from numba.typed import List as NumbaList
 
 from cumuliform.atmosphere import VapourRecord
 from cumuliform.cloudstep import CloudStep, StepBuffers
@@ -213,7 +214,7 @@ class PrimitiveFrames:
 
     positions: np.ndarray  # (F, N, 3) float32, metres, relative to the source on the ground (memory-mapped)
     counts: np.ndarray  # (F,) int64: Nf(s)
-    anchor: np.ndarray  # (K, 3) float64: the cloud base's centre at fractional frames anchor_s
+    anchor: np.ndarray  # (K,) float64: the cloud base's height at fractional frames anchor_s (its x, y: 0, 0)
     anchor_s: np.ndarray  # (K,) ascending
     young: tuple[np.ndarray, np.ndarray]  # heights and water of the frames below YOUNG_FRAMES + 1, for exact bases
     cloudy: tuple[np.ndarray, ...] = ()  # per frame, int32 indices of the cloud particles that may carry copies
@@ -230,8 +231,7 @@ class PrimitiveFrames:
     @classmethod
     def from_primitive(cls, primitive: PrimitiveSet) -> "PrimitiveFrames":
         samples, bases = _interpolated_bases(primitive)
-        anchor = np.zeros((samples.size, 3))
-        anchor[:, 2] = cloud_base_per_frame(bases)
+        anchor = cloud_base_per_frame(bases)
         cloudy = tuple(_source_candidates(primitive, f) for f in range(primitive.n_frames))
         spacing = float(primitive.params.get("spacing_m", PrimitiveParams().spacing_m))
         end = min(YOUNG_FRAMES + 1, primitive.n_frames)
@@ -270,7 +270,8 @@ class PrimitiveFrames:
     def anchor_at(self, s: np.ndarray) -> np.ndarray:
         """(k, 3) anchors at fractional frames s (held at the last frame past the end)."""
         s = np.clip(np.asarray(s, np.float64), 0.0, self.n_frames - 1)
-        out = np.stack([np.interp(s, self.anchor_s, self.anchor[:, axis]) for axis in range(3)], axis=1)
+        out = np.zeros((s.size, 3))
+        out[:, 2] = np.interp(s, self.anchor_s, self.anchor)
         young = s < min(YOUNG_FRAMES, self.n_frames - 1)
         if young.any():
             exact = _bases_kernel(*self.young, self.counts, s[young], CLOUDY)
@@ -306,8 +307,7 @@ class PrimitiveFrames:
 
     def cloudy_count_at(self, s: np.ndarray) -> np.ndarray:
         """Cloudy particles at fractional frames s (those of frame floor(s))."""
-        sizes = np.array([c.size for c in self.cloudy], np.int64)
-        return sizes[self.frame_of(s)[0]]
+        return np.array([c.size for c in self.cloudy], np.int64)[self.frame_of(s)[0]]
 
 
 class PrimitiveLibrary:
@@ -323,6 +323,8 @@ class PrimitiveLibrary:
             raise ValueError(f"the primitives' frame dts differ ({sorted(dts)} s): the copies share one clock")
         self.frame_dt_s = self.frames[0].frame_dt_s
         self._peaks: list[np.ndarray | None] = [None] * len(self.frames)
+        self.positions_list = _typed_list([f.positions for f in self.frames])
+        self.rise_list = _typed_list([f.rise for f in self.frames])
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -330,6 +332,9 @@ class PrimitiveLibrary:
     def groups(self, species: np.ndarray):
         """(species index, its primitive, the positions in ``species`` of its copies) for every species present."""
         species = np.asarray(species)
+        if len(self.frames) == 1:
+            yield 0, self.frames[0], slice(None)
+            return
         for k, frames in enumerate(self.frames):
             where = np.flatnonzero(species == k)
             if where.size:
@@ -352,6 +357,19 @@ class PrimitiveLibrary:
 
     def count_at(self, species: np.ndarray, s: np.ndarray) -> np.ndarray:
         return self._per_copy(species, 0, lambda f, s: f.count_at(s), s).astype(np.int64)
+
+    def frames_at(self, species: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(f0, f1, w, counts, anchors) of copies at fractional frames s, in one pass over the species: what a
+        step's kernel needs."""
+        s = np.asarray(s, np.float64)
+        f0, f1 = np.zeros(s.size, np.int64), np.zeros(s.size, np.int64)
+        w, counts, anchors = np.zeros(s.size, np.float32), np.zeros(s.size, np.int64), np.zeros((s.size, 3))
+        for _, frames, where in self.groups(species):
+            sub = s[where]
+            f0[where], f1[where], w[where] = frames.frame_of(sub)
+            counts[where] = frames.counts[f0[where]]
+            anchors[where] = frames.anchor_at(sub)
+        return f0, f1, w, counts, anchors
 
     def cloudy_count_at(self, species: np.ndarray, s: np.ndarray) -> np.ndarray:
         return self._per_copy(species, 0, lambda f, s: f.cloudy_count_at(s), s).astype(np.int64)
@@ -383,6 +401,14 @@ class PrimitiveLibrary:
             self._peaks[k] = np.array([np.nanmax(water[f], initial=0.0) for f in range(water.shape[0])],
                                       np.float32)
         return self._peaks[k]
+
+
+def _typed_list(arrays: list[np.ndarray]) -> NumbaList:
+    """The species' arrays as one Numba list, so one kernel launch maps the copies of every species."""
+    out = NumbaList()
+    for array in arrays:
+        out.append(np.asarray(array))
+    return out
 
 
 def as_library(primitives: PrimitiveLibrary | PrimitiveFrames) -> PrimitiveLibrary:
@@ -628,31 +654,49 @@ _BLOCK = 48
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, below, rise, lean, out):
-    """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor_c) for i < counts[c],
+def _map_copies(positions_of, species, f0, f1, w, counts, offsets, sources, sizes, anchors, below, rises_of, lean,
+                out):
+    """out[offsets[c] + i] = source_c + R_c (lerp(P[f0_c, i], P[f1_c, i], w_c) - anchor_c) for i < counts[c], P the
+    positions of copy c's species (``positions_of[species[c]]``: all species in one launch, so the threads share
+    the copies of every species),
     except that heights below the copy's source are scaled by below_c instead of R_c (``below_base_scale``).
 
     Written as out = S + ca P[f0] + cb P[f1] over flat runs of floats, where S is the copy's xyz constant tiled
     over a block of 16 particles: a fixed-length inner loop without the stride-3 pattern, which the compiler
     vectorises (a plain xyz loop ran at a third of NumPy's copy speed, this one at about its speed). A copy held
     at a frame (w = 0: every copy past the primitive's end) reads one frame, not two. Copies whose clear column
-    would reach below the ground take a second pass over their heights, copies in a sheared wind one over their
-    x, y: + lean_c lerp(rise[f0_c, i], rise[f1_c, i], w_c).
+    would reach below the ground squeeze its heights in the same pass (a branch-free select on the z lanes);
+    copies in a sheared wind take a second pass over their x, y: + lean_c lerp(rise[f0_c, i], rise[f1_c, i], w_c).
     """
     for c in prange(counts.shape[0]):
         n3 = 3 * counts[c]
+        positions = positions_of[species[c]]
         a = positions[f0[c]].reshape(-1)
         b = positions[f1[c]].reshape(-1)
         r = sizes[c]
         ca = np.float32(r * (1.0 - w[c]))
         cb = np.float32(r * w[c])
+        z0 = np.float32(sources[c, 2])
         pattern = np.empty(_BLOCK, np.float32)
+        squeeze = np.zeros(_BLOCK, np.float32)  # on the z lanes: (below / R - 1), applied under the source only
         for j in range(0, _BLOCK, 3):
             for axis in range(3):
                 pattern[j + axis] = sources[c, axis] - r * anchors[c, axis]
+            if below[c] < r:
+                squeeze[j + 2] = np.float32(below[c] / r - 1.0)
         o = out[3 * offsets[c]: 3 * offsets[c] + n3]
         full = n3 - n3 % _BLOCK
-        if cb == 0.0:
+        if below[c] < r and cb == 0.0:  # the squeeze in the same pass, branch-free: o += s min(o - z0, 0)
+            for base in range(0, full, _BLOCK):
+                for j in range(_BLOCK):
+                    v = pattern[j] + ca * a[base + j]
+                    o[base + j] = v + squeeze[j] * min(v - z0, np.float32(0.0))
+        elif below[c] < r:
+            for base in range(0, full, _BLOCK):
+                for j in range(_BLOCK):
+                    v = pattern[j] + ca * a[base + j] + cb * b[base + j]
+                    o[base + j] = v + squeeze[j] * min(v - z0, np.float32(0.0))
+        elif cb == 0.0:
             for base in range(0, full, _BLOCK):
                 for j in range(_BLOCK):
                     o[base + j] = pattern[j] + ca * a[base + j]
@@ -661,16 +705,12 @@ def _map_copies(positions, f0, f1, w, counts, offsets, sources, sizes, anchors, 
                 for j in range(_BLOCK):
                     o[base + j] = pattern[j] + ca * a[base + j] + cb * b[base + j]
         for k in range(full, n3):
-            o[k] = pattern[k - full] + ca * a[k] + cb * b[k]
-        if below[c] < r:
-            z0 = np.float32(sources[c, 2])
-            squeeze = np.float32(below[c] / r)
-            for k in range(2, n3, 3):
-                if o[k] < z0:
-                    o[k] = z0 + (o[k] - z0) * squeeze
+            v = pattern[k - full] + ca * a[k] + cb * b[k]
+            o[k] = v + squeeze[k - full] * min(v - z0, np.float32(0.0))
         lx = lean[c, 0]
         ly = lean[c, 1]
         if lx != 0.0 or ly != 0.0:
+            rise = rises_of[species[c]]
             ra = rise[f0[c]]
             rb = rise[f1[c]]
             wc = np.float32(w[c])
@@ -726,8 +766,7 @@ class CloudMapper:
         copies = copies[g.dissipated(t, copies) < 1.0]  # evaporated copies are gone
         species = g.species[copies]
         s = g.speed[copies] * (t - g.t0[copies])
-        f0, f1, w = library.frame_of(species, s)
-        counts = library.count_at(species, s)
+        f0, f1, w, counts, anchors = library.frames_at(species, s)
         offsets = np.zeros(copies.size + 1, np.int64)
         np.cumsum(counts, out=offsets[1:])
         total = int(offsets[-1])
@@ -739,13 +778,11 @@ class CloudMapper:
         else:
             out = buffers.get("positions", 3)
         sources = source_positions(t, copies, g, self.record, library)
-        anchors = library.anchor_at(species, s)
         size = g.size[copies]
         below = below_base_scale(size, sources[:, 2], anchors[:, 2]).astype(np.float32)
         lean = library.lean(self.record.wind, species, size, g.speed[copies], sources[:, 2]).astype(np.float32)
-        for _, frames, mine in library.groups(species):
-            _map_copies(frames.positions, f0[mine], f1[mine], w[mine], counts[mine], offsets[mine], sources[mine],
-                        size[mine], anchors[mine], below[mine], frames.rise, lean[mine], out)
+        _map_copies(library.positions_list, species, f0, f1, w, counts, offsets, sources, size, anchors, below,
+                    library.rise_list, lean, out)
         fields = {name: self._field_source(name, name == "cloud_water") for name in ("cloud_water", "temperature")
                   if all(getattr(frames, name) is not None for frames in library.frames)}
         return CloudStep(t, library.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
