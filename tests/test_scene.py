@@ -404,3 +404,12 @@ def test_parse_scene_from_text(tmp_path):
     assert (scene.name, scene.steps, scene.source) == ("mine", 400, None)
     with pytest.raises(SceneError, match=r"^inline: \[scene\] steps = 0: expected"):
         parse_scene("[scene]\nsteps = 0\n", file="inline")
+
+
+def test_the_readmes_scene_example_loads(tmp_path):
+    """The README shows species, wind, lifetime and a camera path in one example: it must stay a valid scene."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    example = readme.split("## Shaping the clouds", 1)[1].split("```toml\n", 1)[1].split("```", 1)[0]
+    scene = _load_text(tmp_path, example)
+    assert scene.mapping.species == ("humilis", "mediocris", "congestus") and scene.wind.shear_per_km == 3.0
+    assert scene.camera.moves and scene.mapping.lifetime_s == 1200.0
