@@ -323,11 +323,22 @@ class PrimitiveLibrary:
             raise ValueError(f"the primitives' frame dts differ ({sorted(dts)} s): the copies share one clock")
         self.frame_dt_s = self.frames[0].frame_dt_s
         self._peaks: list[np.ndarray | None] = [None] * len(self.frames)
-        self.positions_list = _typed_list([f.positions for f in self.frames])
-        self.rise_list = _typed_list([f.rise for f in self.frames])
+        self._kernel_lists: tuple[NumbaList, NumbaList] | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
+
+    def __getstate__(self) -> dict:
+        # Numba lists hold native memory that does not pickle (Dask ships the library to its workers): each
+        # process builds its own on first use
+        return {**self.__dict__, "_kernel_lists": None}
+
+    def kernel_lists(self) -> tuple[NumbaList, NumbaList]:
+        """Every species' positions and rise as Numba lists, so one kernel launch maps the copies of all."""
+        if self._kernel_lists is None:
+            self._kernel_lists = (_typed_list([f.positions for f in self.frames]),
+                                  _typed_list([f.rise for f in self.frames]))
+        return self._kernel_lists
 
     def groups(self, species: np.ndarray):
         """(species index, its primitive, the positions in ``species`` of its copies) for every species present."""
@@ -404,7 +415,6 @@ class PrimitiveLibrary:
 
 
 def _typed_list(arrays: list[np.ndarray]) -> NumbaList:
-    """The species' arrays as one Numba list, so one kernel launch maps the copies of every species."""
     out = NumbaList()
     for array in arrays:
         out.append(np.asarray(array))
@@ -781,8 +791,9 @@ class CloudMapper:
         size = g.size[copies]
         below = below_base_scale(size, sources[:, 2], anchors[:, 2]).astype(np.float32)
         lean = library.lean(self.record.wind, species, size, g.speed[copies], sources[:, 2]).astype(np.float32)
-        _map_copies(library.positions_list, species, f0, f1, w, counts, offsets, sources, size, anchors, below,
-                    library.rise_list, lean, out)
+        positions_list, rise_list = library.kernel_lists()
+        _map_copies(positions_list, species, f0, f1, w, counts, offsets, sources, size, anchors, below, rise_list,
+                    lean, out)
         fields = {name: self._field_source(name, name == "cloud_water") for name in ("cloud_water", "temperature")
                   if all(getattr(frames, name) is not None for frames in library.frames)}
         return CloudStep(t, library.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
