@@ -42,7 +42,7 @@ def test_frames_on_local_dask_workers_have_the_serial_runs_bytes(serial_run, tmp
     assert main([*RUN, "--out", str(out), "--export", "vdb,npz,usd", "--vdb-grids", "level", "--exr",
                  "--workers", "2"]) == 0
     serial, distributed = outputs(serial_run), outputs(out)
-    assert len(serial) == 3 + FRAMES * 5  # USD stage (3 files) + per frame: PNG, EXR, OpenVDB, npz, USD
+    assert len(serial) == 4 + FRAMES * 5  # USD stage (3 files), scene.json + per frame: PNG, EXR, OpenVDB, npz, USD
     assert distributed.keys() == serial.keys()
     assert [name for name in serial if distributed[name] != serial[name]] == []
     stats = json.loads((out / "stats.json").read_text())

@@ -487,3 +487,114 @@ def test_read_vdb_reads_openvdb_headers_and_refuses_blosc(openvdb, tmp_path):
     assert proc.returncode == 0, proc.stderr
     with pytest.raises(ValueError, match="Blosc"):
         read_vdb(path)
+
+
+# --- vector grids (vec3s: velocity), file metadata, file names -----------------------------------------------
+
+
+def swirl(shape=(30, 41, 140), seed=4) -> np.ndarray:
+    """A sparse [z, y, x, 3] vector field: a rotating blob, components of both signs, one voxel with only vz."""
+    rng = np.random.default_rng(seed)
+    density = blobs(shape, 6, seed=seed)
+    z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float32) for n in shape), indexing="ij")
+    v = np.stack([-(y - shape[1] / 2), x - shape[2] / 2, rng.normal(size=shape).astype(np.float32)], axis=-1)
+    v = np.where((density > 0)[..., None], v, 0).astype(np.float32)
+    v[0, 0, 0] = (0.0, 0.0, 2.5)
+    return v
+
+
+@pytest.mark.parametrize("compression", ["none", "zip"])
+@pytest.mark.parametrize("half", [False, True])
+def test_reference_reads_vector_grids_exactly(openvdb, tmp_path, compression, half):
+    vel = swirl()
+    density = blobs((30, 41, 140), 6, seed=4)
+    path = tmp_path / f"vel_{half}_{compression}.vdb"
+    infos = write_vdb(path, {"density": density, "vel": vel}, grid=TRANSFORM, half=half, compression=compression,
+                      grid_class={"vel": "unknown"}, grid_metadata={"vel": {"vector_type": "contravariant relative"}})
+    stored = vel.astype(np.float16).astype(np.float32) if half else vel
+    assert infos[1].active_voxels == np.count_nonzero((stored != 0).any(axis=3))
+    result = reference_check(tmp_path, path, {"density": density.astype(np.float16).astype(np.float32) if half
+                                              else density, "vel": stored}, IJK)
+    g = result["grids"]["vel"]
+    assert g["value_type"] == "vec3s" and g["class"] == "unknown" and g["half"] is half
+    assert g["vector_type"] == "contravariant relative"  # OpenVDB's own reading of the metadata
+    assert g["n_value_mismatch"] == 0, g.get("first_mismatch")
+    assert g["margin_nonzero"] == 0 and g["accessor_bad"] == []
+    assert g["active_voxel_count"] == g["expected_active"] == g["read_by_name_active"]
+    assert g["active_set_equal"] and g["active_tiles"] == 0
+    assert g["bbox"] == g["expected_bbox"]
+    assert np.allclose(np.array(g["index_to_world"]), gridspec_centre(TRANSFORM, IJK), rtol=0, atol=1e-9)
+    assert result["grids"]["density"]["n_value_mismatch"] == 0
+
+
+def test_vdb_print_names_the_vector_tree(tmp_path):
+    _require("vdb_print", shutil.which("vdb_print") is not None)
+    path = tmp_path / "v.vdb"
+    write_vdb(path, {"vel": swirl()}, grid=TRANSFORM, grid_class="unknown")
+    out = subprocess.run(["vdb_print", "-l", str(path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "Tree_vec3s_5_4_3" in out.stdout and "Background value: [0, 0, 0]" in out.stdout
+
+
+@pytest.mark.parametrize("compression", ["none", "zip"])
+@pytest.mark.parametrize("half", [False, True])
+def test_vector_round_trip(tmp_path, compression, half):
+    vel = swirl(seed=8)
+    path = tmp_path / "v.vdb"
+    write_vdb(path, {"vel": vel, "density": blobs((30, 41, 140), 3, seed=8)}, grid=TRANSFORM, half=half,
+              compression=compression)
+    back, _ = read_vdb(path)
+    want = vel.astype(np.float16).astype(np.float32) if half else vel
+    assert back["vel"].grid_type == "Tree_vec3s_5_4_3" and back["vel"].half is half
+    assert np.array_equal(back["vel"].dense(), want)
+
+
+def test_vector_threshold_is_on_the_length():
+    v = np.zeros((8, 8, 8, 3), np.float32)
+    v[1, 1, 1] = (0.03, 0.04, 0.0)   # length 0.05: dropped at 0.06
+    v[2, 2, 2] = (0.0, 0.0, -0.07)   # kept
+    infos = write_vdb_to_memory({"vel": v}, threshold=0.06)
+    assert infos[0].active_voxels == 1 and infos[0].bbox_min == (2, 2, 2)
+
+
+def test_vector_grids_refuse_other_shapes(tmp_path):
+    with pytest.raises(ValueError, match=r"\[z, y, x, 3\]"):
+        write_vdb(tmp_path / "x.vdb", {"vel": np.zeros((2, 2, 2, 2), np.float32)}, grid=TRANSFORM)
+    with pytest.raises(ValueError, match="float16"):
+        write_vdb(tmp_path / "x.vdb", {"vel": np.full((2, 2, 2, 3), 1e5, np.float32)}, grid=TRANSFORM, half=True)
+    assert not list(tmp_path.iterdir())
+
+
+def test_file_metadata_reads_back_without_the_grids(tmp_path):
+    meta = {"scene": "fig5", "step": 420, "time_s": 4200.0, "camera_position": (1.5, -2.0, 3.25),
+            "camera_width": 96, "ground": True, "grid_shape_xyz": (37, 32, 83)}
+    path = tmp_path / "m.vdb"
+    write_vdb(path, {"density": blobs((9, 9, 9), 2, seed=1)}, grid=TRANSFORM, metadata=meta)
+    assert vdb.read_vdb_metadata(path) == {"creator": "cumuliform", **meta}
+    (tmp_path / "not.vdb").write_bytes(b"hello, world, this is not a VDB file")
+    with pytest.raises(ValueError, match="not an OpenVDB file"):
+        vdb.read_vdb_metadata(tmp_path / "not.vdb")
+    path.write_bytes(path.read_bytes()[:70])
+    with pytest.raises(ValueError, match="ends inside its metadata"):
+        vdb.read_vdb_metadata(path)
+
+
+@pytest.mark.parametrize("pattern", ["vdb/cloud.{step:04d}.vdb", "density_{step:05d}.vdb", "fig5/v2_{step}.vdb",
+                                     "c.{step:06d}.vdb"])
+def test_file_name_patterns_dccs_read_as_sequences(pattern):
+    assert vdb.check_pattern(pattern) == pattern
+    assert vdb.VdbOutput(pattern=pattern).files(42) == [f"exports/{pattern.format(step=42)}"]
+
+
+@pytest.mark.parametrize("pattern, problem", [
+    ("cloud.vdb", "one field"), ("cloud.{step}.{step}.vdb", "one field"), ("cloud.{frame}.vdb", "one field"),
+    ("cloud.{step:04d}.v2.vdb", "digits"), ("cloud2{step:04d}.vdb", "digits"), ("cloud.{step:04d}.exr", ".vdb"),
+    ("/tmp/cloud.{step}.vdb", "inside exports"), ("../cloud.{step}.vdb", "inside exports"),
+    ("cloud.{step:s}.vdb", "cloud.{step:s}.vdb"), ("cloud.{step.real}.vdb", "one field"), ("cloud.{.vdb", "{"),
+])
+def test_bad_file_name_patterns_are_one_line(pattern, problem):
+    from cumuliform.export.base import OutputError
+
+    with pytest.raises(OutputError, match="--vdb-pattern") as error:
+        vdb.check_pattern(pattern)
+    assert problem in str(error.value) and "\n" not in str(error.value)

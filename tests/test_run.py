@@ -44,7 +44,7 @@ def test_run_writes_frames_video_sheet_stats_and_exports(tiny_run):
     assert {"render", "splat", "exports"} <= set(stats["timings_s"])
     assert stats["render"]["render_s_per_frame"] > 0
     # exports: one OpenVDB density and one PLY particle cache per frame, matching the simulation
-    grids, _ = read_vdb(out / "exports" / "density_00420.vdb")
+    grids, _ = read_vdb(out / "exports" / "vdb" / "cloud.0420.vdb")
     assert "density" in grids and grids["density"].dense().max() > 0
     particles = read_ply(out / "exports" / "particles_00420.ply")
     assert len(particles["position"]) == stats["cloud_particles"]
@@ -64,7 +64,7 @@ def test_rerun_keeps_finished_frames_and_redoes_missing_or_damaged_ones(tiny_run
     damaged = out / "frames" / "frame_00415.png"
     damaged.write_bytes(damaged.read_bytes()[:-1] + b"\0")
     (out / "frames" / "frame_00375.png").unlink()
-    vdb = out / "exports" / "density_00395.vdb"
+    vdb = out / "exports" / "vdb" / "cloud.0395.vdb"
     vdb.write_bytes(vdb.read_bytes()[:100])
     kept = (out / "frames" / "frame_00335.png").stat().st_mtime_ns
     assert main(["run", TINY, "--out", str(out), "--export", "vdb,ply", *FAST]) == 0
@@ -81,7 +81,7 @@ def test_rerun_keeps_finished_frames_and_redoes_missing_or_damaged_ones(tiny_run
     assert main(["run", TINY, "--out", str(out), "--view", "above", "--overwrite", *FAST]) == 0
     stats = json.loads((out / "stats.json").read_text())
     assert stats["render"]["rendered_now"] == stats["render"]["frames"]
-    assert not list((out / "exports").glob("*.vdb"))  # the old run's exports went with it
+    assert not list((out / "exports").rglob("*.vdb"))  # the old run's exports went with it
     assert json.loads((out / "manifest.json").read_text())["made_from"]["render"]["view"] == "above"
 
 
@@ -114,7 +114,7 @@ def test_openvdb_export_can_carry_level_and_temperature_grids(tmp_path, cached_d
     out = tmp_path / "grids"
     assert main(["run", TINY, "--out", str(out), "--frames", "420", "--export", "vdb",
                  "--vdb-grids", "level,temperature", *FAST]) == 0
-    grids, _ = read_vdb(out / "exports" / "density_00420.vdb")
+    grids, _ = read_vdb(out / "exports" / "vdb" / "cloud.0420.vdb")
     assert set(grids) == {"density", "level", "temperature"}
     density, level, temperature = (grids[name].dense() for name in ("density", "level", "temperature"))
     cloud = density > 0

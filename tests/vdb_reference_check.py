@@ -5,8 +5,8 @@ Run by Debian's interpreter, which owns pyopenvdb (not by cumuliform's venv):
     /usr/bin/python3 tests/vdb_reference_check.py FILE.vdb EXPECTED.npz
 
 EXPECTED.npz holds ``spec`` (a JSON string: ``{"grids": [names...], "ijk": [[i, j, k], ...]}``), and per grid
-``NAME`` the array ``values/NAME`` (float32 [z, y, x], the values the file must hold exactly) and, where the
-grid was stored as float16, ``original/NAME`` (the float32 values before rounding).
+``NAME`` the array ``values/NAME`` (float32 [z, y, x], or [z, y, x, 3] for a vector grid: the values the file must
+hold exactly) and, where the grid was stored as float16, ``original/NAME`` (the float32 values before rounding).
 
 Prints one JSON object: what OpenVDB read (grid names, class, half flag, metadata, active voxel count,
 active bounding box, voxel size, index-to-world of the ``ijk`` points, leaf count) and how the values compare
@@ -34,13 +34,14 @@ def _plain(value):
 
 
 def check_grid(grid, expected, original, ijk_points):
-    nz, ny, nx = expected.shape
+    nz, ny, nx = expected.shape[:3]
+    tail = expected.shape[3:]  # (3,) for a vector grid
     out = {
         "name": grid.name,
         "value_type": grid.valueTypeName,
         "class": str(grid.gridClass),
         "half": bool(grid.saveFloatAsHalf),
-        "background": float(grid.background),
+        "background": np.asarray(grid.background, np.float64).tolist(),
         "metadata": {k: _plain(grid[k]) for k in grid.metadata.keys()},
         "active_voxel_count": int(grid.activeVoxelCount()),
         "leaf_count": int(grid.leafCount()),
@@ -49,11 +50,12 @@ def check_grid(grid, expected, original, ijk_points):
         "voxel_size": list(grid.transform.voxelSize()),
         "transform_type": str(grid.transform.typeName),
         "index_to_world": [list(grid.transform.indexToWorld(tuple(int(c) for c in p))) for p in ijk_points],
-        "expected_active": int(np.count_nonzero(expected)),
+        "expected_active": int(np.count_nonzero(_nonzero(expected))),
+        "vector_type": str(getattr(grid, "vectorType", "")) if tail else None,
     }
     bmin, bmax = grid.evalActiveVoxelBoundingBox()
     out["bbox"] = [list(bmin), list(bmax)]
-    nonzero = np.nonzero(expected)  # (k, j, i)
+    nonzero = np.nonzero(_nonzero(expected))  # (k, j, i)
     if len(nonzero[0]):
         out["expected_bbox"] = [[int(nonzero[2].min()), int(nonzero[1].min()), int(nonzero[0].min())],
                                 [int(nonzero[2].max()), int(nonzero[1].max()), int(nonzero[0].max())]]
@@ -61,16 +63,17 @@ def check_grid(grid, expected, original, ijk_points):
         out["expected_bbox"] = None
 
     # every voxel of the array's box, and a margin of one voxel around it (must be background)
-    dense = np.full((nx + 2, ny + 2, nz + 2), np.float32(-7.0), np.float32)
+    dense = np.full((nx + 2, ny + 2, nz + 2, *tail), np.float32(-7.0), np.float32)
     grid.copyToArray(dense, ijk=(-1, -1, -1))
-    got = dense.transpose(2, 1, 0)  # -> [z, y, x]
+    got = np.swapaxes(dense, 0, 2)  # -> [z, y, x]
     inner = got[1:-1, 1:-1, 1:-1]
-    differ = inner != expected
+    differ = _nonzero(inner != expected)
     out["n_value_mismatch"] = int(differ.sum())
     out["max_abs_diff"] = float(np.abs(inner.astype(np.float64) - expected).max())
     if differ.any():
         k, j, i = (int(c[0]) for c in np.nonzero(differ))
-        out["first_mismatch"] = {"ijk": [i, j, k], "got": float(inner[k, j, i]), "expected": float(expected[k, j, i])}
+        out["first_mismatch"] = {"ijk": [i, j, k], "got": np.asarray(inner[k, j, i]).tolist(),
+                                 "expected": np.asarray(expected[k, j, i]).tolist()}
     shell = got.copy()
     shell[1:-1, 1:-1, 1:-1] = 0
     out["margin_nonzero"] = int(np.count_nonzero(shell))
@@ -98,12 +101,19 @@ def check_grid(grid, expected, original, ijk_points):
     for p in list(ijk_points) + [(-1, 0, 0), (nx, ny, nz), (0, -1, 0), (0, 0, nz + 5)]:
         i, j, k = (int(c) for c in p)
         inside = 0 <= i < nx and 0 <= j < ny and 0 <= k < nz
-        want_v = float(expected[k, j, i]) if inside else 0.0
+        want_v = np.asarray(expected[k, j, i], np.float64) if inside else np.zeros(tail)
         v, on = acc.probeValue((i, j, k))
-        if float(v) != want_v or bool(on) != (want_v != 0.0) or float(acc.getValue((i, j, k))) != want_v:
-            bad.append([i, j, k, float(v), bool(on), want_v])
+        v, value = np.asarray(v, np.float64), np.asarray(acc.getValue((i, j, k)), np.float64)
+        if (v != want_v).any() or bool(on) != bool((want_v != 0.0).any()) or (value != want_v).any():
+            bad.append([i, j, k, v.tolist(), bool(on), want_v.tolist()])
     out["accessor_bad"] = bad
     return out
+
+
+def _nonzero(a):
+    """Per voxel, whether a value (or any component of a vector) is not zero."""
+    a = np.asarray(a)
+    return (a != 0).any(axis=3) if a.ndim == 4 else a != 0
 
 
 def main(argv):

@@ -106,6 +106,23 @@ def _presets_command(args: argparse.Namespace) -> None:
     print("\ncumuliform presets NAME prints a preset's scene file, a starting point for your own.")
 
 
+def _blender_addon_command(args: argparse.Namespace) -> None:
+    from cumuliform.blender import ADDON_FOLDER, write_addon_zip
+
+    if args.path:
+        print(ADDON_FOLDER)
+        return
+    python = args.python or sys.executable
+    if not Path(python).exists():
+        raise CommandError(f"--python {python!r} does not exist: give the Python that has cumuliform installed")
+    try:
+        out = write_addon_zip(args.out, python)
+    except ValueError as error:
+        raise CommandError(f"--out: {error}") from None
+    print(f"wrote {out}: install it in Blender (Edit > Preferences > Add-ons > Install...); it runs cumuliform with "
+          f"{python}")
+
+
 def _simulate_command(args: argparse.Namespace) -> None:
     import resource
 
@@ -302,6 +319,18 @@ def build_parser() -> argparse.ArgumentParser:
     primitive.add_argument("--rebuild", action="store_true", help="simulate again even if a cached set exists")
     primitive.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     primitive.set_defaults(handler=_primitive_command)
+
+    addon = commands.add_parser(
+        "blender-addon", help="write the Blender add-on (a zip to install in Blender)",
+        description="Write cumuliform's Blender add-on: a panel that runs a preset or scene file in the background "
+                    "and imports the cloud as an animated OpenVDB volume with its material, sun and camera "
+                    "(docs/openvdb.md).")
+    addon.add_argument("--out", default="cumuliform_blender.zip", help="the zip to write "
+                       "(default: cumuliform_blender.zip)")
+    addon.add_argument("--python", help="the Python the add-on runs cumuliform with (default: this one)")
+    addon.add_argument("--path", action="store_true", help="print the folder of the add-on installed with the "
+                       "package instead")
+    addon.set_defaults(handler=_blender_addon_command)
 
     presets = commands.add_parser("presets", help="list the built-in scenes (the paper's figures)",
                                   description="List the built-in scenes, or print one preset's scene file.")

@@ -24,7 +24,7 @@ FieldSource = Callable[["CloudStep", "np.ndarray | None"], np.ndarray]
 """fn(step, out) -> the field of every particle of ``step`` (written into ``out`` when given)."""
 
 FIELD_BYTES = {"positions": 12, "cloud_water": 4, "weights": 4, "temperature": 4, "level": 1, "copy_id": 4,
-               "age": 4}
+               "age": 4, "velocity": 12}
 """Bytes per particle of each array a step may hold."""
 
 
@@ -73,7 +73,8 @@ class CloudStep:
     spacing_m: float
     """The primitive's particle spacing: an unscaled particle stands for spacing^3 of air."""
     sources: Mapping[str, FieldSource] = field(default_factory=dict, repr=False)
-    """How to compute the fields that need the simulation: "cloud_water" (kg/kg), "temperature" (K)."""
+    """How to compute the fields that need the simulation: "cloud_water" (kg/kg), "temperature" (K), "velocity"
+    (m/s)."""
     buffers: StepBuffers | None = field(default=None, repr=False)
     _fields: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
@@ -114,6 +115,11 @@ class CloudStep:
         return self.field("temperature")
 
     @property
+    def velocity(self) -> np.ndarray:
+        """(n, 3) float32: velocity, m/s (from the neighbouring steps' positions; the simulation side says how)."""
+        return self.field("velocity")
+
+    @property
     def weights(self) -> np.ndarray:
         """(n,) float32: cloud water x the volume of air each particle stands for, (R spacing)^3 (kg/kg m^3).
         Splatted and divided by the voxel volume this gives the voxel-averaged cloud-water mixing ratio: a copy
@@ -146,7 +152,8 @@ class CloudStep:
         return counts
 
     def _buffer(self, name: str) -> np.ndarray | None:
-        return None if self.buffers is None else self.buffers.get(name)
+        """A reused float32 array for a field source: one value a particle, three for a vector (velocity)."""
+        return None if self.buffers is None else self.buffers.get(name, FIELD_BYTES.get(name, 4) // 4)
 
 
 def _per_copy(values: np.ndarray, step: CloudStep, dtype: type) -> np.ndarray:

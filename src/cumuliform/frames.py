@@ -54,6 +54,9 @@ class FrameEvaluation:
         self.grid = job.grid
         self.scene_name = job.sim.scene.name
         self.run_id = job.run_id
+        self.camera = job.camera
+        self.lights = job.lights
+        self.render = job.params
         self.threads = threads
         self._workspace = workspace
         self._grids = grids

@@ -533,6 +533,7 @@ class CloudMapper:
         fields = {name: self._field_source(values) for name, values in
                   (("cloud_water", self.primitive.cloud_water), ("temperature", self.primitive.temperature))
                   if values is not None}
+        fields["velocity"] = self._velocity
         return CloudStep(t, self.primitive.frame_dt_s, out[: 3 * total].reshape(total, 3), copies, offsets,
                          g.level[copies], g.size[copies], g.t0[copies], self.primitive.spacing_m, fields, buffers)
 
@@ -547,3 +548,44 @@ class CloudMapper:
             _copy_field(values, f0, f1, w, self.primitive.counts[f0], step.offsets, out)
             return out[: step.n_particles]
         return compute
+
+    def _velocity(self, step: CloudStep, out: np.ndarray | None) -> np.ndarray:
+        """(n, 3) float32 m/s: each particle's velocity, the difference of its positions at the neighbouring steps
+        as ``step`` evaluates them (wind, growth, the anchor, the squeeze under the base: whatever moves it).
+
+        Central, (x(t+1) - x(t-1)) / (2 dt), where the particle exists at both neighbours; one-sided where it does
+        not: a particle born since t - 1 (its copy was selected at t, or the primitive emitted it since) takes
+        (x(t+1) - x(t)) / dt; one at the last step, or whose copy is gone at t + 1, (x(t) - x(t-1)) / dt. A
+        particle with neither neighbour (born at the last step) has velocity 0. Memory: the two neighbours'
+        positions, one at a time, and this step's particles' positions there (12 bytes a particle each)."""
+        n, t = step.n_particles, step.step
+        velocity = np.empty((n, 3), np.float32) if out is None else out[: 3 * n].reshape(n, 3)
+        velocity.fill(0.0)
+        found = {d: self._same_particles(step, self.step(t + d)) for d in (-1, 1)
+                 if 0 <= t + d <= self.genealogy.n_steps}
+        none = (np.zeros(n, bool), None)
+        (had, before), (has, after) = found.get(-1, none), found.get(1, none)
+        for where, late, early, span in ((had & has, after, before, 2.0), (has & ~had, after, step.positions, 1.0),
+                                         (had & ~has, step.positions, before, 1.0)):
+            if where.any():
+                velocity[where] = np.subtract(late[where], early[where], dtype=np.float64) / (span * step.dt_s)
+        return velocity
+
+    @staticmethod
+    def _same_particles(step: CloudStep, other: CloudStep) -> tuple[np.ndarray, np.ndarray]:
+        """(present, positions): whether each particle of ``step`` exists in ``other`` (the same copy, the same
+        primitive particle: copies keep their particles, numbered in order of birth), and its (n, 3) float32
+        position there (0 where absent)."""
+        present = np.zeros(step.n_particles, bool)
+        positions = np.zeros((step.n_particles, 3), np.float32)
+        if other.copies.size == 0:
+            return present, positions
+        order = np.argsort(other.copies, kind="stable")
+        index = order[np.minimum(np.searchsorted(other.copies, step.copies, sorter=order), other.copies.size - 1)]
+        counts, other_counts = np.diff(step.offsets), np.diff(other.offsets)
+        for c in np.flatnonzero(other.copies[index] == step.copies):
+            k = min(int(counts[c]), int(other_counts[index[c]]))
+            start, other_start = int(step.offsets[c]), int(other.offsets[index[c]])
+            present[start:start + k] = True
+            positions[start:start + k] = other.positions[other_start:other_start + k]
+        return present, positions

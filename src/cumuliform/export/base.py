@@ -11,12 +11,17 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
 from cumuliform.cloudstep import CloudStep
 from cumuliform.grid import GridSpec
+
+if TYPE_CHECKING:  # the renderer's types, for the outputs that describe the view (export/dcc.py)
+    from cumuliform.render.camera import Camera
+    from cumuliform.render.params import RenderParams
+    from cumuliform.render.registry import Lights
 
 __all__ = ["Frame", "FrameSizes", "Output", "OutputError", "OutputOption"]
 
@@ -34,6 +39,12 @@ class Frame(Protocol):
     run_id: str
     """The run's fingerprint (with the step it names files' ids, the same in every rerun)."""
     threads: int
+    camera: Camera
+    """The frame's camera (the picture's)."""
+    lights: Lights
+    """The frame's sun, sky and ground."""
+    render: RenderParams
+    """The run's render settings (exposure, the cloud's optical constants)."""
 
     def density(self) -> np.ndarray:
         """(nz, ny, nx) float32 cloud-water mixing ratio (kg/kg), capped at the run's ceiling."""
@@ -76,6 +87,8 @@ class Output:
     name: ClassVar[str]
     help: ClassVar[str]
     options: ClassVar[tuple[OutputOption, ...]] = ()
+    needs: ClassVar[tuple[str, ...]] = ()
+    """Outputs whose files this one refers to: chosen with it, and finished before it."""
     bytes_per_particle: ClassVar[int] = 0
     """Memory a worker needs for this output beyond the frame's own (particle attributes, writer copies)."""
     bytes_per_voxel: ClassVar[int] = 0

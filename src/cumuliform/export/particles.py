@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import os
 import zipfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -343,13 +343,16 @@ def read_usd_points(path: str | os.PathLike[str],
 
 
 def stitch_usd_frames(path: str | os.PathLike[str], frame_files: Iterable[str | os.PathLike[str]],
-                      fps: float = 24.0, prim_path: str = "/Cloud") -> Path:
+                      fps: float = 24.0, prim_path: str = "/Cloud",
+                      decorate: Callable[[Any], None] | None = None) -> Path:
     """One USD stage at ``path`` (``.usda``) that plays the one-frame USD files ``frame_files`` (written by
     ``write_usd_points``, ascending time codes) as value clips (``UsdUtils.StitchClips``): readers see one
     time-sampled ``Points`` prim, and only the frame being read is loaded. Beside it: ``NAME.topology.usda`` (the
     prims) and ``NAME.manifest.usda`` (which attributes are animated). Up axis Z, metres,
-    timeCodesPerSecond = framesPerSecond = ``fps``. The three files are written under a temp folder and moved
-    into place, the stage last, so a killed run never leaves a stage pointing at missing layers."""
+    timeCodesPerSecond = framesPerSecond = ``fps``; the default prim is ``prim_path``'s top prim. ``decorate``:
+    called with the ``Usd.Stage`` before it is saved, to author more prims in it (``cumuliform.export.stage``).
+    The three files are written under a temp folder and moved into place, the stage last, so a killed run never
+    leaves a stage pointing at missing layers."""
     import shutil
     import tempfile
 
@@ -378,6 +381,9 @@ def stitch_usd_frames(path: str | os.PathLike[str], frame_files: Iterable[str | 
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         stage.SetTimeCodesPerSecond(fps)
         stage.SetFramesPerSecond(fps)
+        stage.SetDefaultPrim(stage.GetPrimAtPath(Sdf.Path(prim_path).GetPrefixes()[0]))
+        if decorate is not None:
+            decorate(stage)
         layer.Save()
         produced = sorted(Path(temp).iterdir(), key=lambda f: f.name == target.name)  # the stage last
         for file in produced:
@@ -421,15 +427,18 @@ class NpzOutput(Output):
 
 
 class UsdOutput(Output):
-    """The animation's particles as one USD stage (Houdini Solaris, Omniverse, Blender): a one-frame USD file per
-    frame, written with the frame, and at the end a small stage that plays them as value clips."""
+    """The run as one USD stage (Houdini Solaris, Omniverse, usdview, Blender): the OpenVDB sequence as a volume
+    with a time-sampled file path, the particles, the sun, the sky and the camera (``cumuliform.export.stage``).
+    A one-frame USD points file is written with each frame; the stage, at the end, plays them as value clips. It
+    needs the OpenVDB sequence and its scene.json: choosing usd chooses vdb too."""
 
     name = "usd"
-    help = ("USD points per frame (exports/usd/particles_NNNNN.usdc) and one time-sampled stage playing them, "
-            "exports/particles.usda")
+    help = ("USD stage exports/scene.usda: the OpenVDB sequence as a UsdVol volume (vdb is written too), the "
+            "particles (exports/usd/particles_NNNNN.usdc per frame), sun, sky and camera")
     bytes_per_particle = 37  # the attribute arrays and USD's own copy of them
     file_bytes_per_particle = 16
-    STAGE = "exports/particles.usda"
+    STAGE = "exports/scene.usda"
+    needs = ("vdb",)
 
     def files(self, step: int) -> list[str]:
         return [f"exports/usd/particles_{step:05d}.usdc"]
@@ -443,4 +452,7 @@ class UsdOutput(Output):
         return [self.STAGE, self.STAGE.replace(".usda", ".topology.usda"), self.STAGE.replace(".usda", ".manifest.usda")]
 
     def finish(self, steps: Iterable[int], folder: Path, fps: int) -> None:
-        stitch_usd_frames(folder / self.STAGE, [folder / self.files(step)[0] for step in steps], fps=fps)
+        from cumuliform.export.dcc import SCENE_FILE
+        from cumuliform.export.stage import write_stage
+
+        write_stage(folder / self.STAGE, folder / SCENE_FILE, [folder / self.files(step)[0] for step in steps])

@@ -25,14 +25,16 @@ ALWAYS = ("png",)
 
 
 def choose_outputs(names: Sequence[str], values: Mapping[str, Any] | None = None) -> list[Output]:
-    """The outputs called ``names`` (plus the ones always written), each with the values of its options found in
-    ``values`` (option name -> value; only the outputs that have an option take it)."""
+    """The outputs called ``names`` (plus the ones always written, and those a chosen one ``needs``: the USD
+    stage refers to the OpenVDB files), each with the values of its options found in ``values`` (option name ->
+    value; only the outputs that have an option take it)."""
     unknown = [n for n in names if n not in OUTPUTS]
     if unknown:
         choices = ", ".join(n for n in OUTPUTS if n not in ALWAYS)
         raise OutputError(f"unknown export {unknown[0]!r}: expected a comma list of {choices}")
     values = dict(values or {})
-    chosen = list(dict.fromkeys([*ALWAYS, *names]))
+    needed = [need for name in names for need in OUTPUTS[name].needs]
+    chosen = list(dict.fromkeys([*ALWAYS, *needed, *names]))  # an output after those it needs (their finish first)
     outputs = []
     for name in chosen:
         cls = OUTPUTS[name]

@@ -8,7 +8,8 @@ What is written
 ---------------
 * One file holds one or more **float grids** (``{"density": array, "temperature": array, ...}``), each a
   3-D array indexed ``[z, y, x]`` like every cumuliform volume (``GridSpec.shape`` is ``(nz, ny, nx)``),
-  stored as float32 (or float16 with ``half=True``).
+  stored as float32 (or float16 with ``half=True``), and **vector grids** (``{"vel": array}`` of shape
+  ``(nz, ny, nx, 3)``, x, y, z components): OpenVDB's ``Tree_vec3s_5_4_3``, three float32 (or float16) per voxel.
 * **Placement**: all grids of a file share one ``cumuliform.grid.GridSpec``. ``origin`` is the world
   ``(x, y, z)`` of the **min corner** of voxel ``[0, 0, 0]``, metres; ``voxel_size`` an edge in metres. Array
   element ``[k, j, i]`` becomes the VDB voxel at index coordinate ``(i, j, k)`` (OpenVDB's ijk are x, y, z), and
@@ -18,7 +19,8 @@ What is written
   axes, z up.
 * **Sparse**: the standard OpenVDB tree (``Tree_float_5_4_3``: root -> 32^3 internal -> 16^3 internal -> 8^3
   leaves). Background value 0. A voxel is **active** when its stored value is not 0 and ``|value| >
-  threshold`` (default ``threshold=0``: every non-zero voxel); voxels at or under the threshold are written as
+  threshold`` (default ``threshold=0``: every non-zero voxel; for a vector its length); voxels at or under the
+  threshold are written as
   inactive background 0, so nothing is lost at the default. Only 8^3 leaves holding an active voxel are
   written, and only their active values (OpenVDB's own "active mask" compression: per node the flag
   ``NO_MASK_OR_INACTIVE_VALS``, as every fog volume OpenVDB writes). No tiles.
@@ -53,22 +55,26 @@ import os
 import struct
 import uuid
 import zlib
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
 import numpy as np
 
-from cumuliform.atomic import atomic_output
-from cumuliform.export.base import Frame, Output, OutputError, OutputOption
+from cumuliform.atomic import atomic_output, save_json
+from cumuliform.export.base import Frame, FrameSizes, Output, OutputError, OutputOption
+from cumuliform.export.dcc import SCENE_FILE, frame_metadata, scene_description
 from cumuliform.grid import GridSpec
 
 __all__ = [
+    "DEFAULT_PATTERN",
     "GRID_TYPE",
     "VDB_GRIDS",
+    "VEC3_GRID_TYPE",
     "VdbOutput",
     "VdbGridInfo",
+    "read_vdb_metadata",
     "write_vdb",
 ]
 
@@ -78,6 +84,7 @@ MAGIC = 0x56444220  # " BDV" read as a little-endian int64
 FILE_VERSION = 224  # OPENVDB_FILE_VERSION_MULTIPASS_IO: current since OpenVDB 3
 LIBRARY_VERSION = (10, 0)
 GRID_TYPE = "Tree_float_5_4_3"
+VEC3_GRID_TYPE = "Tree_vec3s_5_4_3"
 HALF_SUFFIX = "_HalfFloat"
 COMPRESS_NONE, COMPRESS_ZIP, COMPRESS_ACTIVE_MASK, COMPRESS_BLOSC = 0x0, 0x1, 0x2, 0x4
 # per-node flag saying which inactive values are stored (io/Compression.h)
@@ -115,8 +122,8 @@ def _grid_parts(grid: GridSpec, arrays: Mapping[str, np.ndarray]) -> tuple[np.nd
     if not isinstance(grid, GridSpec):
         raise ValueError(f"grid {grid!r} is invalid: expected a cumuliform.grid.GridSpec")
     for name, array in arrays.items():
-        if any(n > m for n, m in zip(array.shape, grid.shape)):
-            raise ValueError(f"grid {name!r} has shape {array.shape}, larger than the GridSpec's {grid.shape} "
+        if any(n > m for n, m in zip(array.shape[:3], grid.shape)):
+            raise ValueError(f"grid {name!r} has shape {array.shape[:3]}, larger than the GridSpec's {grid.shape} "
                              "(nz, ny, nx)")
     return grid.origin.copy(), np.full(3, grid.voxel_size)
 
@@ -134,8 +141,9 @@ def _check_grid(name: Any, array: Any) -> np.ndarray:
     if not isinstance(name, str) or not name or "\x1e" in name:
         raise ValueError(f"grid name {name!r} is invalid: expected a non-empty string")
     a = np.asarray(array)
-    if a.ndim != 3 or min(a.shape) < 1:
-        raise ValueError(f"grids[{name!r}] has shape {a.shape}: expected a 3-D array [z, y, x] of at least one voxel")
+    if a.ndim not in (3, 4) or (a.ndim == 4 and a.shape[3] != 3) or min(a.shape[:3], default=0) < 1:
+        raise ValueError(f"grids[{name!r}] has shape {a.shape}: expected a 3-D array [z, y, x] (a float grid) or "
+                         "[z, y, x, 3] (a vector grid) of at least one voxel")
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) or a.dtype == np.bool_:
         raise ValueError(f"grids[{name!r}] has dtype {a.dtype}: expected real numbers")
     if max(a.shape) > INT32_MAX:
@@ -210,15 +218,17 @@ class _Tree:
 
 
 def _build_tree(stored: np.ndarray, active: np.ndarray) -> _Tree:
-    """Cut a [z, y, x] grid into 8^3 leaves; keep those with an active voxel, in tree order."""
-    nz, ny, nx = stored.shape
+    """Cut a [z, y, x] grid (or [z, y, x, 3] vector grid) into 8^3 leaves; keep those with an active voxel, in
+    tree order."""
+    nz, ny, nx = active.shape
+    tail = stored.shape[3:]  # () for a float grid, (3,) for a vector grid
     bz, by, bx = -(-nz // 8), -(-ny // 8), -(-nx // 8)
-    if (bz * 8, by * 8, bx * 8) == stored.shape:
+    if (bz * 8, by * 8, bx * 8) == active.shape:
         vals, on = stored, active
     else:  # pad to whole leaves
-        vals = np.zeros((bz * 8, by * 8, bx * 8), np.float32)
+        vals = np.zeros((bz * 8, by * 8, bx * 8, *tail), np.float32)
         vals[:nz, :ny, :nx] = stored
-        on = np.zeros(vals.shape, bool)
+        on = np.zeros((bz * 8, by * 8, bx * 8), bool)
         on[:nz, :ny, :nx] = active
     on6 = on.reshape(bz, 8, by, 8, bx, 8)
     iz, iy, ix = np.nonzero(on6.any(axis=(1, 3, 5)))
@@ -228,7 +238,8 @@ def _build_tree(stored: np.ndarray, active: np.ndarray) -> _Tree:
     ix, iy, iz = ix[order], iy[order], iz[order]
     # a leaf's 512 values are x-major, z fastest (LeafNode::coordToOffset): [z, y, x] blocks -> [x, y, z]
     leaf_mask = on6[iz, :, iy, :, ix, :].transpose(0, 3, 2, 1).reshape(-1, 512)
-    leaf_vals = vals.reshape(bz, 8, by, 8, bx, 8)[iz, :, iy, :, ix, :].transpose(0, 3, 2, 1).reshape(-1, 512)
+    blocks = vals.reshape(bz, 8, by, 8, bx, 8, *tail)[iz, :, iy, :, ix, :]
+    leaf_vals = blocks.transpose(0, 3, 2, 1, *range(4, 4 + len(tail))).reshape(-1, 512, *tail)
     counts = leaf_mask.sum(axis=1)
     n_active = int(counts.sum())
     bbox = None
@@ -251,8 +262,9 @@ def _mask_bytes(offsets: np.ndarray, size: int) -> bytes:
     return np.packbits(bits, bitorder="little").tobytes()
 
 
-def _tree_bytes(tree: _Tree, half: bool, zipped: bool) -> tuple[bytes, bytes, int]:
-    """(topology, buffers, estimated memory) of a tree, as Tree::writeTopology / writeBuffers write them."""
+def _tree_bytes(tree: _Tree, half: bool, zipped: bool, components: int) -> tuple[bytes, bytes, int]:
+    """(topology, buffers, estimated memory) of a tree of ``components`` floats per voxel (1: float, 3: vec3s), as
+    Tree::writeTopology / writeBuffers write them."""
     coords = tree.coords
     n = len(coords)
     # an internal node holding only children: no active tile values to store, so the flag and an empty array
@@ -268,7 +280,7 @@ def _tree_bytes(tree: _Tree, half: bool, zipped: bool) -> tuple[bytes, bytes, in
     upper_starts = np.append(np.nonzero(new_upper)[0], n)
     inner_starts = np.append(np.nonzero(new_inner)[0], n)
     n_upper, n_inner = len(upper_starts) - 1, len(inner_starts) - 1
-    topo = [struct.pack("<fII", 0.0, 0, n_upper)]  # background, tiles, children
+    topo = [bytes(4 * components), struct.pack("<II", 0, n_upper)]  # background (zero), tiles, children
     upper_size, inner_size = 1 << (3 * LOG2_UPPER), 1 << (3 * LOG2_INNER)
     q = 0  # next inner node
     for i, j in zip(upper_starts[:-1], upper_starts[1:]):
@@ -286,7 +298,7 @@ def _tree_bytes(tree: _Tree, half: bool, zipped: bool) -> tuple[bytes, bytes, in
 
     dtype = "<f2" if half else "<f4"
     data = tree.values.astype(dtype).tobytes()
-    size = 2 if half else 4
+    size = (2 if half else 4) * components
     ends = (np.cumsum(tree.counts) * size).tolist()
     masks = tree.masks.tobytes()
     flag = bytes([NO_MASK_OR_INACTIVE_VALS])
@@ -296,7 +308,7 @@ def _tree_bytes(tree: _Tree, half: bool, zipped: bool) -> tuple[bytes, bytes, in
         bufs += [masks[64 * q:64 * q + 64], flag, _chunk(data[start:end], zipped)]
         start = end
     # OpenVDB's memUsage, roughly: leaf = mask + origin + buffer; internal = value/child table + two masks
-    mem = 128 + n * (64 + 12 + 16 + 512 * 4) + n_inner * (4096 * 8 + 2 * 512 + 16) \
+    mem = 128 + n * (64 + 12 + 16 + 512 * 4 * components) + n_inner * (4096 * 8 + 2 * 512 + 16) \
         + n_upper * (32768 * 8 + 2 * 4096 + 16) + n_upper * 64
     return b"".join(topo), b"".join(bufs), mem
 
@@ -393,13 +405,14 @@ def _write_grid(f: BinaryIO, name: str, array: np.ndarray, half: bool, threshold
         stored = array.astype(np.float16).astype(np.float32)
     else:
         stored = array
-    active = stored != 0
+    vector = stored.ndim == 4
+    active = (stored != 0).any(axis=3) if vector else stored != 0
     if threshold > 0:
-        active &= np.abs(stored) > threshold
-    stored = np.where(active, stored, np.float32(0)) if threshold > 0 else stored
+        active &= (np.sqrt((stored.astype(np.float64) ** 2).sum(axis=3)) if vector else np.abs(stored)) > threshold
+        stored = np.where(active[..., None] if vector else active, stored, np.float32(0))
     tree = _build_tree(stored, active)
-    topology, buffers, mem = _tree_bytes(tree, half, zipped)
-    nz, ny, nx = array.shape
+    topology, buffers, mem = _tree_bytes(tree, half, zipped, 3 if vector else 1)
+    nz, ny, nx = array.shape[:3]
     bbox_min, bbox_max = tree.bbox if tree.bbox else ((INT32_MAX,) * 3, (INT32_MIN,) * 3)
     meta = {
         **extra,
@@ -414,7 +427,8 @@ def _write_grid(f: BinaryIO, name: str, array: np.ndarray, half: bool, threshold
         "is_saved_as_half_float": half,
         "cumuliform_shape": (nx, ny, nz),
     }
-    head = _string(name) + _string(GRID_TYPE + (HALF_SUFFIX if half else "")) + _string("")  # no instance parent
+    grid_type = (VEC3_GRID_TYPE if vector else GRID_TYPE) + (HALF_SUFFIX if half else "")
+    head = _string(name) + _string(grid_type) + _string("")  # no instance parent
     body = struct.pack("<I", flags) + _metamap(meta) + transform_bytes + struct.pack("<i", 1) + topology
     grid_pos = f.tell() + len(head) + 24
     block_pos = grid_pos + len(body)
@@ -428,11 +442,64 @@ def _write_grid(f: BinaryIO, name: str, array: np.ndarray, half: bool, threshold
                        tree.bbox[1] if tree.bbox else None, half)
 
 
+# --- reading a file's own metadata -------------------------------------------------------------------------
+
+_META_TYPES = {"string": None, "bool": "<B", "int32": "<i", "int64": "<q", "float": "<f", "double": "<d",
+               "vec3i": "<3i", "vec3s": "<3f", "vec3d": "<3d"}
+
+
+def read_vdb_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The file-level metadata of an OpenVDB file (the map after the header; no grid is read): what a run's
+    frames carry for the tools that rebuild their scene (``cumuliform.export.dcc``). ValueError for a file that
+    is not OpenVDB or holds a metadata type outside OpenVDB's basic ones."""
+    with open(path, "rb") as f:
+        head = f.read(21)
+        if len(head) < 21 or struct.unpack_from("<q", head)[0] != MAGIC:
+            raise ValueError(f"{path}: not an OpenVDB file")
+        version, _, _, has_offsets = struct.unpack_from("<IIIB", head, 8)
+        if version < 222:
+            raise ValueError(f"{path}: OpenVDB file version {version} is older than this reader knows (222)")
+        f.read(36)  # the UUID
+
+        def take(n: int) -> bytes:
+            data = f.read(n)
+            if len(data) != n:
+                raise ValueError(f"{path}: OpenVDB file ends inside its metadata")
+            return data
+
+        def string() -> str:
+            (n,) = struct.unpack("<I", take(4))
+            return take(n).decode("utf-8")
+
+        (count,) = struct.unpack("<I", take(4))
+        out: dict[str, Any] = {}
+        for _ in range(count):
+            name, type_name = string(), string()
+            (size,) = struct.unpack("<I", take(4))
+            raw = take(size)
+            if type_name not in _META_TYPES:
+                raise ValueError(f"{path}: metadata {name!r} has type {type_name!r}, which this reader does not know")
+            fmt = _META_TYPES[type_name]
+            if fmt is None:
+                out[name] = raw.decode("utf-8")
+            else:
+                value = struct.unpack(fmt, raw)
+                out[name] = bool(value[0]) if type_name == "bool" else (value[0] if len(value) == 1 else value)
+    return out
+
+
 # --- as an output of a run ----------------------------------------------------------------------------------
 
-VDB_GRIDS = ("density", "level", "temperature")
-"""Grids a run's OpenVDB files may hold: cloud water (kg/kg), and the cloud-water-weighted mean recursion level and
-temperature (K) of each voxel."""
+VDB_GRIDS = ("density", "level", "temperature", "velocity")
+"""Grids a run's OpenVDB files may hold: cloud water (kg/kg); the cloud-water-weighted mean recursion level and
+temperature (K) of each voxel; and its cloud-water-weighted mean particle velocity (m/s, a vector grid)."""
+
+GRID_NAMES = {"density": "density", "level": "level", "temperature": "temperature", "velocity": "vel"}
+"""The name each grid has in the files: ``vel`` is what Houdini, Blender and Karma look for."""
+
+DEFAULT_PATTERN = "vdb/cloud.{step:04d}.vdb"
+"""Where a run's frames go, under exports/: ``NAME.####.vdb`` with the simulation step as the frame number, the
+sequence DCCs expect (Blender, Houdini's ``$F4``). ``density_{step:05d}.vdb`` gives the names of cumuliform 0.1."""
 
 
 def _grid_list(text: str) -> tuple[str, ...]:
@@ -443,35 +510,112 @@ def _grid_list(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(["density", *names]))
 
 
+def check_pattern(text: str) -> str:
+    """A file-name pattern for a run's frames: a relative path ending in ``.vdb`` with one ``{step}`` field (a
+    format spec such as ``{step:04d}`` pads it) and no digits touching it or after it, so every DCC reads the step
+    as the frame number of a sequence. OutputError, in one line, otherwise."""
+    import string
+
+    def refuse(problem: str) -> OutputError:
+        return OutputError(f"--vdb-pattern {text!r}: {problem}; e.g. {DEFAULT_PATTERN!r}")
+
+    try:
+        fields = list(string.Formatter().parse(text))
+    except ValueError as error:
+        raise refuse(str(error)) from None
+    names = [name for _, name, _, _ in fields if name is not None]
+    if names != ["step"]:
+        raise refuse("it must hold exactly one field, {step}")
+    try:
+        example = text.format(step=123)
+    except (ValueError, TypeError) as error:
+        raise refuse(f"the step's format: {error}") from None
+    at = next(i for i, (_, name, _, _) in enumerate(fields) if name is not None)
+    before, after = fields[at][0], "".join(literal for literal, *_ in fields[at + 1:])
+    if not example.endswith(".vdb"):
+        raise refuse("it must end in .vdb")
+    if before[-1:].isdigit() or any(c.isdigit() for c in after):
+        raise refuse("no digits may touch the step or follow it (DCCs read the last number as the frame)")
+    if Path(example).is_absolute() or ".." in Path(example).parts or "\\" in text:
+        raise refuse("it must be a path inside exports/ (relative, no '..', '/' between folders)")
+    if text.format(step=7) == text.format(step=8):
+        raise refuse("the step must show in the name")
+    return text
+
+
 class VdbOutput(Output):
-    """One OpenVDB file per frame, the density grid (and extra grids), for Blender, Houdini and game engines."""
+    """One OpenVDB file per frame, the density grid (and extra grids), for Blender, Houdini and game engines; at
+    the end, ``exports/scene.json``: the sequence, its frame rate, and each frame's camera and sun, for the tools
+    that rebuild the scene around it (the Blender add-on, the USD stage)."""
 
     name = "vdb"
-    help = "OpenVDB fog volume per frame, exports/density_NNNNN.vdb (cloud water, kg/kg; metres, z up)"
+    help = ("OpenVDB fog volume per frame, exports/vdb/cloud.SSSS.vdb (S: the step; cloud water, kg/kg; metres, "
+            "z up) and exports/scene.json (frames, fps, camera, sun)")
     options = (
         OutputOption("grids", "--vdb-grids", "extra OpenVDB grids beside density: level (mean recursion level), "
-                     "temperature (K)", ("density",), _grid_list),
+                     "temperature (K), velocity (a vec3s grid 'vel', m/s, for motion blur)", ("density",),
+                     _grid_list),
         OutputOption("half", "--half", "store OpenVDB grids as half floats", False),
+        OutputOption("zip", "--vdb-zip", "compress OpenVDB leaves with zlib (smaller, slower to write)", False),
+        OutputOption("pattern", "--vdb-pattern", "OpenVDB file names under exports/, with one {step} field "
+                     f"(default {DEFAULT_PATTERN})", DEFAULT_PATTERN,
+                     check_pattern),
     )
     bytes_per_voxel = 8  # the writer's copy of a grid, and its sparse tree
     file_bytes_per_voxel = 4
+    VELOCITY_BYTES_PER_PARTICLE = 48
+    """The velocity field (12 bytes a particle), a neighbouring step's positions and this step's particles'
+    positions at both neighbours (``CloudMapper._velocity``)."""
+    VELOCITY_BYTES_PER_VOXEL = 28
+    """The vel grid (12 bytes a voxel), its writer's copy, and one component's mean at a time."""
 
     def check(self) -> None:
         grids = tuple(self.values["grids"])
         if "density" not in grids or any(g not in VDB_GRIDS for g in grids):
             raise OutputError(f"vdb grids {list(grids)!r}: expected density plus any of {', '.join(VDB_GRIDS[1:])}")
         self.values["grids"] = grids
+        check_pattern(self.values["pattern"])
+
+    def memory(self, sizes: FrameSizes) -> int:
+        need = super().memory(sizes)
+        if "velocity" in self.values["grids"]:
+            need += self.VELOCITY_BYTES_PER_PARTICLE * sizes.particles + self.VELOCITY_BYTES_PER_VOXEL * sizes.voxels
+        return need
+
+    def file_bytes(self, sizes: FrameSizes) -> int:
+        return super().file_bytes(sizes) * (4 if "velocity" in self.values["grids"] else 1)
 
     def files(self, step: int) -> list[str]:
-        return [f"exports/density_{step:05d}.vdb"]
+        return [f"exports/{self.values['pattern'].format(step=step)}"]
+
+    def run_files(self) -> list[str]:
+        return [SCENE_FILE]
 
     def write(self, frame: Frame, folder: Path) -> None:
         cloud = frame.cloud
+        wanted = self.values["grids"]
         grids = {"density": frame.density()}
-        if "level" in self.values["grids"]:
+        if "level" in wanted:
             grids["level"] = frame.mean(cloud.level.astype(np.float32))
-        if "temperature" in self.values["grids"]:
+        if "temperature" in wanted:
             grids["temperature"] = frame.mean(cloud.temperature)
+        if "velocity" in wanted:
+            velocity = cloud.field("velocity")
+            grids["vel"] = np.stack([frame.mean(np.ascontiguousarray(velocity[:, axis])) for axis in range(3)],
+                                    axis=-1)
         write_vdb(folder / self.files(cloud.step)[0], grids, grid=frame.grid, half=self.values["half"],
-                  metadata={"scene": frame.scene_name, "step": int(cloud.step)},
+                  compression="zip" if self.values["zip"] else "none",
+                  grid_class={"vel": "unknown"} if "vel" in grids else "fog volume",
+                  metadata=frame_metadata(frame),
+                  grid_metadata={"vel": VELOCITY_METADATA} if "vel" in grids else None,
                   file_uuid=uuid.uuid5(uuid.NAMESPACE_URL, f"cumuliform:{frame.run_id}:{cloud.step}"))
+
+    def finish(self, steps: Sequence[int], folder: Path, fps: int) -> None:
+        frames = [(step, file, read_vdb_metadata(folder / file)) for step in steps for file in self.files(step)]
+        scene = scene_description(frames, fps, [GRID_NAMES[g] for g in self.values["grids"]], self.values["half"])
+        save_json(scene, folder / SCENE_FILE)
+
+
+VELOCITY_METADATA = {"vector_type": "contravariant relative", "unit": "m/s"}
+"""The vel grid's metadata: OpenVDB's vector type of a displacement-like vector (what Houdini gives velocity), and
+its unit, metres per second of simulated time."""
