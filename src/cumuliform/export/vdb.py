@@ -612,7 +612,8 @@ class VdbOutput(Output):
 
     def finish(self, steps: Sequence[int], folder: Path, fps: int) -> None:
         frames = [(step, file, read_vdb_metadata(folder / file)) for step in steps for file in self.files(step)]
-        scene = scene_description(frames, fps, [GRID_NAMES[g] for g in self.values["grids"]], self.values["half"])
+        grids = [GRID_NAMES[g] for g in VDB_GRIDS if g in self.values["grids"]]  # as each file holds them
+        scene = scene_description(frames, fps, grids, self.values["half"])
         save_json(scene, folder / SCENE_FILE)
 
 
