@@ -123,20 +123,28 @@ def test_the_sequence_is_named_as_dccs_expect_with_one_transform(run):
     assert len(transforms) == 1  # one constant transform for the whole sequence
 
 
-def test_the_vel_grid_is_the_water_weighted_mean_particle_velocity(run, sim):
+def test_the_vel_grid_is_the_water_weighted_mean_particle_velocity_padded_around_the_cloud(run, sim):
     out, _ = run
     scene = json.loads((out / "exports" / "scene.json").read_text())
     g = scene["grid"]
     grid = GridSpec(tuple(g["origin"]), g["voxel_size"], tuple(g["shape_xyz"][::-1]))
     grids, _ = read_vdb(out / "exports" / "vdb" / "cloud.0410.vdb")
-    vel = grids["vel"].dense()
+    vel, density = grids["vel"].dense(), grids["density"].dense()
     step = sim.step(410)
-    expected = np.stack([weighted_mean(step.positions, step.weights, np.ascontiguousarray(step.velocity[:, a]), grid)
-                         for a in range(3)], axis=-1)
-    np.testing.assert_allclose(vel, expected, rtol=1e-6, atol=1e-6)
-    cloudy = grids["density"].dense() > 0
+    mean = np.stack([weighted_mean(step.positions, step.weights, np.ascontiguousarray(step.velocity[:, a]), grid)
+                     for a in range(3)], axis=-1)
+    cloudy = density > 0
+    np.testing.assert_allclose(vel[cloudy], mean[cloudy], rtol=1e-6, atol=1e-6)
     assert (np.linalg.norm(vel, axis=-1) > 0)[cloudy].mean() > 0.9
-    assert not vel[~cloudy].any()
+    # beyond the cloud, by the distance its fastest voxel moves in a step: the cloud's velocity, spread
+    reach = int(np.ceil(np.linalg.norm(mean, axis=-1).max() * step.dt_s / grid.voxel_size))
+    assert 1 <= reach <= vdb.VELOCITY_PAD_MAX_VOXELS
+    np.testing.assert_array_equal(vel, vdb.pad_velocity(mean, density, reach))
+    moving = np.linalg.norm(vel, axis=-1) > 0
+    assert moving.sum() > 1.2 * cloudy.sum()
+    k, j, i = np.nonzero(moving)
+    ck, cj, ci = np.nonzero(cloudy)
+    assert k.min() >= ck.min() - reach and k.max() <= ck.max() + reach and i.max() <= ci.max() + reach
     assert grids["vel"].metadata["class"] == "unknown"
     assert grids["vel"].metadata["vector_type"] == "contravariant relative" and grids["vel"].metadata["unit"] == "m/s"
 

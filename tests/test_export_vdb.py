@@ -598,3 +598,26 @@ def test_bad_file_name_patterns_are_one_line(pattern, problem):
     with pytest.raises(OutputError, match="--vdb-pattern") as error:
         vdb.check_pattern(pattern)
     assert problem in str(error.value) and "\n" not in str(error.value)
+
+
+def test_velocity_padding_is_the_weighted_mean_of_the_cloud_around_each_clear_voxel():
+    """Brute force: each clear voxel within ``reach`` (a cube) of cloud takes the density-weighted mean of the
+    velocities there; cloud voxels keep theirs; the rest is 0."""
+    rng = np.random.default_rng(1)
+    density = np.zeros((20, 22, 24), np.float32)
+    density[5:9, 6:10, 10:13] = rng.random((4, 4, 3)) + 0.1
+    density[0, 0, 23] = 0.5  # at the grid's edge
+    velocity = np.zeros((*density.shape, 3), np.float32)
+    velocity[density > 0] = rng.normal(size=(int((density > 0).sum()), 3))
+    reach = 3
+    expected = np.zeros_like(velocity)
+    for k, j, i in np.ndindex(density.shape):
+        if density[k, j, i] > 0:
+            expected[k, j, i] = velocity[k, j, i]
+            continue
+        box = tuple(slice(max(c - reach, 0), c + reach + 1) for c in (k, j, i))
+        w = density[box].astype(np.float64)
+        if w.sum() > 0:
+            expected[k, j, i] = (w[..., None] * velocity[box]).sum(axis=(0, 1, 2)) / w.sum()
+    np.testing.assert_allclose(vdb.pad_velocity(velocity, density, reach), expected, rtol=1e-5, atol=1e-6)
+    assert not vdb.pad_velocity(velocity, np.zeros_like(density), reach).any()

@@ -1,6 +1,7 @@
 """Run inside Blender: import an OpenVDB file, give it a Principled Volume, render with Cycles on the CPU.
 
 blender -b --factory-startup --python render_vdb.py -- FILE.vdb OUT.png
+PYTHON_WITH_BPY render_vdb.py FILE.vdb OUT.png   (the bpy module)
 Prints one JSON line: the grids Blender found and the bounding box of the volume object.
 """
 
@@ -10,7 +11,8 @@ import sys
 
 import bpy
 
-vdb_path, out_path = sys.argv[sys.argv.index("--") + 1:][:2]
+args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+vdb_path, out_path = args[:2]
 scene = bpy.context.scene
 for obj in list(scene.objects):
     bpy.data.objects.remove(obj, do_unlink=True)

@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Any, BinaryIO, Literal
 
 import numpy as np
+from numba import njit, prange
 
 from cumuliform.atomic import atomic_output, save_json
 from cumuliform.export.base import Frame, FrameSizes, Output, OutputError, OutputOption
@@ -69,6 +70,7 @@ from cumuliform.grid import GridSpec
 
 __all__ = [
     "DEFAULT_PATTERN",
+    "pad_velocity",
     "GRID_TYPE",
     "VDB_GRIDS",
     "VEC3_GRID_TYPE",
@@ -566,8 +568,9 @@ class VdbOutput(Output):
     VELOCITY_BYTES_PER_PARTICLE = 48
     """The velocity field (12 bytes a particle), a neighbouring step's positions and this step's particles'
     positions at both neighbours (``CloudMapper._velocity``)."""
-    VELOCITY_BYTES_PER_VOXEL = 28
-    """The vel grid (12 bytes a voxel), its writer's copy, and one component's mean at a time."""
+    VELOCITY_BYTES_PER_VOXEL = 52
+    """The means (12 bytes a voxel), the padded vel grid (12) and its writer's copy (12), and the padding's box
+    sums (16: ``pad_velocity``)."""
 
     def check(self) -> None:
         grids = tuple(self.values["grids"])
@@ -601,8 +604,10 @@ class VdbOutput(Output):
             grids["temperature"] = frame.mean(cloud.temperature)
         if "velocity" in wanted:
             velocity = cloud.field("velocity")
-            grids["vel"] = np.stack([frame.mean(np.ascontiguousarray(velocity[:, axis])) for axis in range(3)],
-                                    axis=-1)
+            mean = np.stack([frame.mean(np.ascontiguousarray(velocity[:, axis])) for axis in range(3)], axis=-1)
+            speed = float(np.sqrt((mean.astype(np.float64) ** 2).sum(axis=-1)).max(initial=0.0))
+            reach = min(VELOCITY_PAD_MAX_VOXELS, max(1, math.ceil(speed * cloud.dt_s / frame.grid.voxel_size)))
+            grids["vel"] = pad_velocity(mean, grids["density"], reach)
         write_vdb(folder / self.files(cloud.step)[0], grids, grid=frame.grid, half=self.values["half"],
                   compression="zip" if self.values["zip"] else "none",
                   grid_class={"vel": "unknown"} if "vel" in grids else "fog volume",
@@ -617,6 +622,70 @@ class VdbOutput(Output):
         save_json(scene, folder / SCENE_FILE)
 
 
+VELOCITY_PAD_MAX_VOXELS = 8
+"""The farthest the vel grid reaches beyond the cloud (``pad_velocity``)."""
+
 VELOCITY_METADATA = {"vector_type": "contravariant relative", "unit": "m/s"}
 """The vel grid's metadata: OpenVDB's vector type of a displacement-like vector (what Houdini gives velocity), and
 its unit, metres per second of simulated time."""
+
+
+def pad_velocity(velocity: np.ndarray, density: np.ndarray, reach: int) -> np.ndarray:
+    """The vel grid as renderers need it: ``velocity`` (nz, ny, nx, 3) where there is cloud (``density`` > 0), and
+    in the clear voxels within ``reach`` voxels of cloud (a cube) the density-weighted mean velocity of the cloud
+    around them; 0 farther away.
+
+    Why: Cycles, Karma and Arnold blur a volume by looking its density up upstream, at x - t v(x) (semi-Lagrangian
+    advection, Kim and Ko 2007): where v is 0, just outside the cloud, the cloud cannot smear outward, so a vel
+    grid that ends with the cloud blurs only its inside (measured with Blender 3.4 and 4.5). The run pads by the
+    distance its fastest voxel moves in one step (1 to ``VELOCITY_PAD_MAX_VOXELS`` voxels): enough for a shutter of
+    one frame when every step is a frame."""
+    out = np.zeros(velocity.shape, np.float32)
+    occupied = [np.flatnonzero(np.any(density > 0, axis=axes)) for axes in ((1, 2), (0, 2), (0, 1))]
+    if any(o.size == 0 for o in occupied):
+        return out
+    box = tuple(slice(max(o[0] - reach, 0), o[-1] + reach + 1) for o in occupied)  # the cloud and its reach
+    weight = np.ascontiguousarray(density[box], np.float32)
+    total = _box_sum(weight, reach)
+    cloud = weight > 0
+    near = (total > 0) & ~cloud
+    for axis in range(3):
+        component = np.ascontiguousarray(velocity[box + (axis,)], np.float32)
+        spread = _box_sum(weight * component, reach)
+        out[box + (axis,)] = np.where(cloud, component,
+                                      np.divide(spread, total, out=np.zeros_like(total), where=near))
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _box_sum(values, reach):
+    """Sum of ``values`` (nz, ny, nx) over the cube of half-width ``reach`` voxels around each voxel (zero outside
+    the grid): three running sums, x, y, then z, each line in float64 and in order (the same bits on any number
+    of threads)."""
+    nz, ny, nx = values.shape
+    a = np.empty_like(values)
+    b = np.empty_like(values)
+    for k in prange(nz):
+        for j in range(ny):
+            _running_box(values[k, j, :], reach, a[k, j, :])
+    for k in prange(nz):
+        for i in range(nx):
+            _running_box(a[k, :, i], reach, b[k, :, i])
+    for j in prange(ny):
+        for i in range(nx):
+            _running_box(b[:, j, i], reach, a[:, j, i])
+    return a
+
+
+@njit(cache=True)
+def _running_box(line, reach, out):
+    n = line.shape[0]
+    total = 0.0
+    for i in range(min(reach, n)):
+        total += line[i]
+    for i in range(n):
+        if i + reach < n:
+            total += line[i + reach]
+        if i - reach - 1 >= 0:
+            total -= line[i - reach - 1]
+        out[i] = total

@@ -66,6 +66,7 @@ def _volume(scene: dict, folder: str, name: str):
     obj.name = name
     volume = obj.data
     volume.name = name
+    volume.render.clipping = 0.0  # Blender skips voxels under 0.001 by default: most of a cloud, in kg/kg
     if scene.get("velocity"):  # while the first file is loaded: Blender accepts only the name of a grid it has seen
         volume.grids.load()
         volume.velocity_grid = scene["velocity"]["grid"]
