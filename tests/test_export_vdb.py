@@ -609,6 +609,9 @@ def test_velocity_padding_is_the_weighted_mean_of_the_cloud_around_each_clear_vo
     density[0, 0, 23] = 0.5  # at the grid's edge
     velocity = np.zeros((*density.shape, 3), np.float32)
     velocity[density > 0] = rng.normal(size=(int((density > 0).sum()), 3))
+    density[14:17, 2:5, 2:5] = 0.3  # a cloud that stands still: its zeros count in the means around it
+    density[5, 6, 10] = 0.2
+    velocity[5, 6, 10] = 0.0
     reach = 3
     expected = np.zeros_like(velocity)
     for k, j, i in np.ndindex(density.shape):

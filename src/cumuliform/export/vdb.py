@@ -632,8 +632,9 @@ its unit, metres per second of simulated time."""
 
 def pad_velocity(velocity: np.ndarray, density: np.ndarray, reach: int) -> np.ndarray:
     """The vel grid as renderers need it: ``velocity`` (nz, ny, nx, 3) where there is cloud (``density`` > 0), and
-    in the clear voxels within ``reach`` voxels of cloud (a cube) the density-weighted mean velocity of the cloud
-    around them; 0 farther away.
+    in the clear voxels within ``reach`` voxels of moving cloud (a cube) the density-weighted mean velocity of the
+    cloud around them; 0 farther away. Only the box around the moving cloud is computed (at the end of a run most
+    copies have played the primitive to its end and stand still).
 
     Why: Cycles, Karma and Arnold blur a volume by looking its density up upstream, at x - t v(x) (semi-Lagrangian
     advection, Kim and Ko 2007): where v is 0, just outside the cloud, the cloud cannot smear outward, so a vel
@@ -641,10 +642,13 @@ def pad_velocity(velocity: np.ndarray, density: np.ndarray, reach: int) -> np.nd
     distance its fastest voxel moves in one step (1 to ``VELOCITY_PAD_MAX_VOXELS`` voxels): enough for a shutter of
     one frame when every step is a frame."""
     out = np.zeros(velocity.shape, np.float32)
-    occupied = [np.flatnonzero(np.any(density > 0, axis=axes)) for axes in ((1, 2), (0, 2), (0, 1))]
+    moving = np.any(velocity != 0, axis=-1) & (density > 0)
+    out[moving] = velocity[moving]
+    occupied = [np.flatnonzero(np.any(moving, axis=axes)) for axes in ((1, 2), (0, 2), (0, 1))]
     if any(o.size == 0 for o in occupied):
         return out
-    box = tuple(slice(max(o[0] - reach, 0), o[-1] + reach + 1) for o in occupied)  # the cloud and its reach
+    # only clear voxels within reach of moving cloud get a velocity, from windows reaching as far again
+    box = tuple(slice(max(o[0] - 2 * reach, 0), o[-1] + 2 * reach + 1) for o in occupied)
     weight = np.ascontiguousarray(density[box], np.float32)
     total = _box_sum(weight, reach)
     cloud = weight > 0
