@@ -202,6 +202,11 @@ def test_the_addon_runs_a_scene_and_its_cloud_is_where_cumuliform_draws_it(tmp_p
     np.testing.assert_allclose(report["camera"]["forward"], forward / np.linalg.norm(forward), atol=1e-6)
     assert report["camera"]["fov_y_deg"] == pytest.approx(view["fov_deg"], rel=1e-6)
     np.testing.assert_allclose(report["sun"]["toward"], scene["frames"][-1]["sun"]["direction"], atol=1e-6)
+    # a run with a ground gets a Lambertian plane at z = 0 (not a copy of the cloud's volume material)
+    assert report["ground"]["nodes"] == ["ShaderNodeBsdfDiffuse", "ShaderNodeOutputMaterial"]
+    assert report["ground"]["z"] == [0.0] * 4
+    np.testing.assert_allclose(report["ground"]["colour"], [0.1, 0.2, 0.3], rtol=1e-6)
+    assert report["world_nodes"] == ["ShaderNodeBackground", "ShaderNodeOutputWorld"]
     assert report["sun"]["energy"] == pytest.approx(scene["frames"][-1]["sun"]["strength"], rel=1e-6)
 
     # the cloud's pixels: Blender's (its picture minus the same without the volume) against cumuliform's (its frame
@@ -219,7 +224,7 @@ def test_the_addon_runs_a_scene_and_its_cloud_is_where_cumuliform_draws_it(tmp_p
     assert ours.sum() > 200  # the cloud covers a good part of the 96 x 64 picture
     overlap = (ours & theirs).sum() / (ours | theirs).sum()
     shift = np.linalg.norm(np.argwhere(ours).mean(axis=0) - np.argwhere(theirs).mean(axis=0))
-    assert overlap > 0.8 and shift < 1.5, (overlap, shift)  # measured: 0.91 and 0.4 pixels (3.4 and 4.5)
+    assert overlap > 0.8 and shift < 1.5, (overlap, shift)  # measured: 0.93, 0.5 px (Blender 3.4); 0.92, 0.7 px (4.5)
     blurred = np.asarray(Image.open(tmp_path / "blender_blur.png").convert("RGB"), np.float64)
     assert np.abs(blurred - np.asarray(Image.open(tmp_path / "blender_cloud.png").convert("RGB"))).mean() > 0.5
 

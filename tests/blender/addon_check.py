@@ -87,4 +87,23 @@ if volumes:
         scene.render.motion_blur_shutter = 1.0
         scene.render.filepath = os.path.abspath(f"{prefix}_{name}.png")
         bpy.ops.render.render(write_still=True)
+# Import run on the same run with a ground: its plane's material is a diffuse surface of the ground's albedo
+if volumes:
+    run_scene_file = os.path.join(os.path.abspath(out_dir), os.path.splitext(os.path.basename(scene_file))[0],
+                                  "exports", "scene.json")
+    with open(run_scene_file) as f:
+        described = json.load(f)
+    described["ground"] = {"albedo": [0.1, 0.2, 0.3]}
+    with_ground = os.path.join(os.path.dirname(run_scene_file), "with_ground.json")
+    with open(with_ground, "w") as f:
+        json.dump(described, f)
+    before = set(bpy.data.objects)
+    bpy.ops.cumuliform.import_run(filepath=with_ground)
+    made = {o.type: o for o in set(bpy.data.objects) - before}
+    ground = made["MESH"]
+    nodes = ground.data.materials[0].node_tree.nodes
+    report["ground"] = {"z": [v.co.z for v in ground.data.vertices], "nodes": sorted(n.bl_idname for n in nodes),
+                        "colour": list(next(n for n in nodes if n.bl_idname == "ShaderNodeBsdfDiffuse")
+                                       .inputs["Color"].default_value)[:3]}
+    report["world_nodes"] = sorted(n.bl_idname for n in bpy.context.scene.world.node_tree.nodes)
 print("CUMULIFORM_JSON " + json.dumps(report))

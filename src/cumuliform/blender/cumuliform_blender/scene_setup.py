@@ -89,10 +89,8 @@ def _material(scene: dict, name: str):
     ``temperature`` as the temperature attribute (blackbody intensity 0), ``level`` through a colour ramp that
     starts and ends at the albedo."""
     look = scene["material"]
-    material = bpy.data.materials.new(f"{name} cloud")
-    material.use_nodes = True
+    material = _node_material(f"{name} cloud")
     nodes, links = material.node_tree.nodes, material.node_tree.links
-    nodes.clear()
     principled = nodes.new("ShaderNodeVolumePrincipled")
     principled.location = (0, 0)
     principled.inputs["Density"].default_value = float(look["extinction_per_qc"])
@@ -122,6 +120,14 @@ def _material(scene: dict, name: str):
     output = nodes.new("ShaderNodeOutputMaterial")
     output.location = (300, 0)
     links.new(principled.outputs["Volume"], output.inputs["Volume"])
+    return material
+
+
+def _node_material(name: str):
+    """A new material with an empty node tree (Blender fills a new one with a copy of the active object's)."""
+    material = bpy.data.materials.new(name)
+    material.use_nodes = True
+    material.node_tree.nodes.clear()
     return material
 
 
@@ -170,9 +176,12 @@ def _camera(scene: dict, name: str):
 def _world(scene: dict, name: str):
     world = bpy.data.worlds.new(f"{name} sky")
     world.use_nodes = True
-    background = world.node_tree.nodes.get("Background") or world.node_tree.nodes.new("ShaderNodeBackground")
+    nodes = world.node_tree.nodes
+    nodes.clear()
+    background = nodes.new("ShaderNodeBackground")
     background.inputs["Color"].default_value = (*scene["sky"]["colour"], 1.0)
     background.inputs["Strength"].default_value = float(scene["sky"]["strength"])
+    world.node_tree.links.new(background.outputs["Background"], nodes.new("ShaderNodeOutputWorld").inputs["Surface"])
     return world
 
 
@@ -182,12 +191,11 @@ def _ground(scene: dict, name: str):
     mesh = bpy.data.meshes.new(f"{name} ground")
     h = size / 2
     mesh.from_pydata([(-h, -h, 0.0), (h, -h, 0.0), (h, h, 0.0), (-h, h, 0.0)], [], [(0, 1, 2, 3)])
-    material = bpy.data.materials.new(f"{name} ground")
-    material.use_nodes = True
-    diffuse = material.node_tree.nodes.get("Principled BSDF")
-    if diffuse is not None:
-        diffuse.inputs["Base Color"].default_value = (*scene["ground"]["albedo"], 1.0)
-        diffuse.inputs["Roughness"].default_value = 1.0
+    material = _node_material(f"{name} ground")
+    nodes = material.node_tree.nodes
+    diffuse = nodes.new("ShaderNodeBsdfDiffuse")  # Lambertian, as cumuliform's ground
+    diffuse.inputs["Color"].default_value = (*scene["ground"]["albedo"], 1.0)
+    material.node_tree.links.new(diffuse.outputs["BSDF"], nodes.new("ShaderNodeOutputMaterial").inputs["Surface"])
     mesh.materials.append(material)
     obj = bpy.data.objects.new(f"{name} ground", mesh)
     bpy.context.scene.collection.objects.link(obj)
