@@ -63,6 +63,9 @@ class FrameEvaluation:
         self.grid = job.grid
         self.scene_name = job.sim.scene.name
         self.run_id = job.run_id
+        self.camera = job.camera(cloud.step)
+        self.lights = job.lights
+        self.render = job.params
         self.threads = threads
         self._workspace = workspace
         self._grids = grids
@@ -93,11 +96,10 @@ class FrameEvaluation:
             density = self.density()
             started = time.perf_counter()
             job = self.job
-            camera = job.camera(self.cloud.step)
-            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, camera, job.lights, job.params,
-                                                              self.threads, self.cloud.step)
+            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, self.camera, job.lights,
+                                                              job.params, self.threads, self.cloud.step)
             if job.params.vapour:
-                self._draw_vapour(camera, density)
+                self._draw_vapour(self.camera, density)
             self.timings["render"] += time.perf_counter() - started
         return self._hdr
 
