@@ -295,7 +295,7 @@ def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(fi
     grid = _grid(sim, [420, sim.steps])
     spacing = sim.mapped_particle_spacing()
     assert grid.voxel_size >= spacing * (1 - 1e-6)
-    assert 10.0 < spacing < 80.0
+    assert 10.0 < spacing < 150.0  # metres, not cells or km (fig6 plays congestus, the coarsest species: ~93 m)
     ceiling = sim.max_cloud_water()
     assert ceiling == pytest.approx(float(np.nanmax(default_primitive_set.cloud_water[-1])))
     free = step_density(sim.step(sim.steps), grid).density
