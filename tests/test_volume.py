@@ -290,14 +290,14 @@ def test_step_weights_are_water_times_r_cubed_times_the_spacing_cubed(fig6):
     np.testing.assert_allclose(cloud.weights, cloud.cloud_water * radius ** 3 * spacing ** 3, rtol=1e-6)
 
 
-def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(fig6, default_primitive_set):
+def test_grid_is_no_finer_than_the_mapped_particles_and_density_has_a_ceiling(fig6):
     sim = fig6
     grid = _grid(sim, [420, sim.steps])
     spacing = sim.mapped_particle_spacing()
     assert grid.voxel_size >= spacing * (1 - 1e-6)
     assert 10.0 < spacing < 150.0  # metres, not cells or km (fig6 plays congestus, the coarsest species: ~93 m)
     ceiling = sim.max_cloud_water()
-    assert ceiling == pytest.approx(float(np.nanmax(default_primitive_set.cloud_water[-1])))
+    assert ceiling == pytest.approx(max(float(np.nanmax(p.cloud_water[-1])) for p in sim.primitives))
     free = step_density(sim.step(sim.steps), grid).density
     clipped = step_density(sim.step(sim.steps), grid, ceiling=ceiling).density
     assert free.max() > ceiling  # overlapping copies add up ...
