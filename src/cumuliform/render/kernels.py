@@ -23,6 +23,13 @@ Kernels:
   non-zero. The camera march skips empty bricks.
 * ``below_radiance``: per grid column, the radiance reaching cloud bases from below (lit ground, or sky).
 * ``render_kernel``: the camera ray march (``_trace`` per ray), parallel over image rows.
+
+Lighting comes in two models. *Uniform*: one sky radiance from every direction, a white sun, a flat ground colour.
+*Physical* (``physical`` true; the tables of ``cumuliform.render.sky``): the sun's irradiance and the skylight
+of the upper hemisphere per grid level (``sun_z``, ``sky_up_z``: they change with height at sunset), the sky-view
+table as the background, a ground lit by the transmitted sun and the sky's irradiance, optionally textured
+(``tile``), and, with ``aerial``, the haze between the camera and what it sees: once per ray at the cloud's
+opacity-weighted depth and once at the ground (``sky_kernels.aerial_rgb``).
 """
 
 from __future__ import annotations
@@ -31,6 +38,8 @@ import math
 
 import numpy as np
 from numba import njit, prange
+
+from cumuliform.render import sky_kernels as SK
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
@@ -400,6 +409,69 @@ def below_radiance(tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, s
     return out
 
 
+@njit(cache=True, fastmath=True)
+def tile_albedo(tile, scale, x, y):
+    """RGB albedo of a ground tile ``tile`` (ny, nx, 3) repeated every ``scale`` metres, at ground point (x, y):
+    bilinear with wrap-around, texel centres at (i + 0.5) scale / nx (``sky.GroundTexture.albedo_at``)."""
+    ny, nx = tile.shape[0], tile.shape[1]
+    u = x / scale * nx - 0.5
+    v = y / scale * ny - 0.5
+    i0f = math.floor(u)
+    j0f = math.floor(v)
+    a = u - i0f
+    b = v - j0f
+    i0 = int(i0f) % nx
+    j0 = int(j0f) % ny
+    i1 = (i0 + 1) % nx
+    j1 = (j0 + 1) % ny
+    out_r = (1 - b) * ((1 - a) * tile[j0, i0, 0] + a * tile[j0, i1, 0]) + b * ((1 - a) * tile[j1, i0, 0] + a * tile[j1, i1, 0])
+    out_g = (1 - b) * ((1 - a) * tile[j0, i0, 1] + a * tile[j0, i1, 1]) + b * ((1 - a) * tile[j1, i0, 1] + a * tile[j1, i1, 1])
+    out_b = (1 - b) * ((1 - a) * tile[j0, i0, 2] + a * tile[j0, i1, 2]) + b * ((1 - a) * tile[j1, i0, 2] + a * tile[j1, i1, 2])
+    return out_r, out_g, out_b
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _level(table, k0, k1, fz, c):
+    """Channel ``c`` of a per-grid-level table (nz, 3), linear between levels k0 and k1."""
+    return (1.0 - fz) * table[k0, c] + fz * table[k1, c]
+
+
+@njit(cache=True, fastmath=True)
+def _physical_background(ox, oy, oz, dx, dy, dz, t_ground, gsun, gsky, ground_albedo, tile, tile_scale,
+                         has_texture, sun_irr, e_sky, skyview, trans_rgb, geo, atm, ap, aerial):
+    """Radiance behind the cloud along a ray under the physical sky: the lit ground where the ray meets it
+    (``gsun``, ``gsky``: its sun and sky light factors, ``_ground_light``), seen through the haze to it, else the
+    sky view. Beyond half the aerial-perspective table's range the hazed ground fades into the sky view's
+    radiance (which holds the planet's ground, hazed, below the horizon): no seam where the table ends."""
+    if t_ground < 1e300:
+        gx = ox + t_ground * dx
+        gy = oy + t_ground * dy
+        if has_texture:
+            ar, ag, ab = tile_albedo(tile, tile_scale, gx, gy)
+        else:
+            ar, ag, ab = ground_albedo[0], ground_albedo[1], ground_albedo[2]
+        er, eg, eb = SK.sun_rgb(trans_rgb, geo, atm, gx, gy, 0.0)
+        k = 1.0 / geo[SK.G_E0]
+        lr = ar * INV_PI * (er * k * sun_irr[0] * gsun + e_sky[0] * gsky)
+        lg = ag * INV_PI * (eg * k * sun_irr[1] * gsun + e_sky[1] * gsky)
+        lb = ab * INV_PI * (eb * k * sun_irr[2] * gsun + e_sky[2] * gsky)
+        if aerial:
+            tr, tg, tb, ir, ig, ib = SK.aerial_rgb(ap, geo, dx, dy, dz, t_ground)
+            lr = tr * lr + ir
+            lg = tg * lg + ig
+            lb = tb * lb + ib
+        d_max = geo[SK.G_AP_MAX]
+        s = min(max((t_ground - 0.5 * d_max) / (0.5 * d_max), 0.0), 1.0)
+        if s > 0.0:
+            s = s * s * (3.0 - 2.0 * s)
+            sr, sg, sb = SK.sky_rgb(skyview, geo, dx, dy, dz)
+            lr = (1.0 - s) * lr + s * sr
+            lg = (1.0 - s) * lg + s * sg
+            lb = (1.0 - s) * lb + s * sb
+        return lr, lg, lb
+    return SK.sky_rgb(skyview, geo, dx, dy, dz)
+
+
 @njit(cache=True, fastmath=True, inline="always")
 def _hash01(seed, a, b):
     """Deterministic uniform [0, 1) from (seed, a, b): a 32-bit integer hash (lowbias32 by C. Wellons)."""
@@ -424,9 +496,13 @@ def _hg(c, g):
 def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ,
            brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
            g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,
-           ground_a, ground_b):
-    """(r, g, b, transmittance through the grid) along one unit-direction ray; ``u`` in [0, 1) offsets its step
-    lattice; ``phase`` is a scratch array of the octaves' phase values."""
+           ground_a, ground_b, physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb,
+           geo, atm, ap, aerial):
+    """(r, g, b, transmittance through the grid, tint) along one unit-direction ray; ``u`` in [0, 1) offsets its
+    step lattice; ``phase`` is a scratch array of the octaves' phase values. Under the physical sky (``physical``)
+    ``tint`` is what the path tracer's light at this ray must be multiplied by: (the haze's transmittance to the
+    cloud times the sun's irradiance at the cloud's height, the haze's transmittance), RGB each, at the cloud's
+    opacity-weighted depth and height; zeros otherwise."""
     nz, ny, nx = density.shape
     mz, my, mx = occ.shape
     lox = origin[0]
@@ -453,6 +529,15 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
     g = 0.0
     b = 0.0
     trans = 1.0
+    sr = sun_irr[0]  # the sun's and the sky's light at a sample (per level under the physical sky)
+    sg = sun_irr[1]
+    sb = sun_irr[2]
+    kr = sky_rad[0]
+    kg = sky_rad[1]
+    kb = sky_rad[2]
+    w_sum = 0.0  # opacity-weighted depth and height of the cloud (the aerial perspective's and sun colour's)
+    w_t = 0.0
+    w_z = 0.0
     t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lox, loy, loz, hix, hiy, hiz)
     t_a = max(t0, 0.0)
     t_b = min(t1, t_ground)
@@ -515,9 +600,16 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
                     sun = 0.0
                     for o in range(n_oct):
                         sun += phase[o] * math.exp(-oct_b[o] * ts)
-                jr = sun * sun_irr[0]
-                jg = sun * sun_irr[1]
-                jb = sun * sun_irr[2]
+                if physical:
+                    sr = _level(sun_z, k0, k1, fz, 0)
+                    sg = _level(sun_z, k0, k1, fz, 1)
+                    sb = _level(sun_z, k0, k1, fz, 2)
+                    kr = _level(sky_up_z, k0, k1, fz, 0)
+                    kg = _level(sky_up_z, k0, k1, fz, 1)
+                    kb = _level(sky_up_z, k0, k1, fz, 2)
+                jr = sun * sr
+                jg = sun * sg
+                jb = sun * sb
                 if use_ambient:
                     if amb_k > 0.0:
                         tu = _trilinear(tau_up, k0, k1, fz, j0, j1, fy, i0, i1, fx)
@@ -527,36 +619,77 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
                     else:
                         up = 0.5
                         down = 0.5
-                    jr += up * sky_rad[0] + down * _bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx)
-                    jg += up * sky_rad[1] + down * _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx)
-                    jb += up * sky_rad[2] + down * _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx)
+                    jr += up * kr + down * _bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx)
+                    jg += up * kg + down * _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx)
+                    jb += up * kb + down * _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx)
                 ext = math.exp(-sigma * dt)
                 w = trans * albedo * (1.0 - ext)
                 r += w * jr
                 g += w * jg
                 b += w * jb
+                if physical:
+                    opacity = trans * (1.0 - ext)
+                    w_sum += opacity
+                    w_t += opacity * tm
+                    w_z += opacity * (oz + tm * dz)
                 trans *= ext
                 if trans < min_transmittance:
                     trans = 0.0
                     break
             t_lo = seg_end
             t_hi = seg_end + step
-    # background: the ground where the ray meets it, else the sky
     seen = trans
+    t_r = 0.0
+    t_g = 0.0
+    t_b = 0.0
+    a_r = 0.0
+    a_g = 0.0
+    a_b = 0.0
+    if physical:
+        if w_sum > 0.0:
+            depth = w_t / w_sum
+            a_r, a_g, a_b = 1.0, 1.0, 1.0
+            if aerial:
+                a_r, a_g, a_b, ir, ig, ib = SK.aerial_rgb(ap, geo, dx, dy, dz, depth)
+                # T L_cloud + (1 - T_cloud) L_in: the haze in front of the cloud covers what the cloud covers
+                r = a_r * r + (1.0 - trans) * ir
+                g = a_g * g + (1.0 - trans) * ig
+                b = a_b * b + (1.0 - trans) * ib
+            ku, kv, kf = _axis((w_z / w_sum - loz) * inv_h - 0.5, nz)
+            t_r = a_r * _level(sun_z, ku, kv, kf, 0)
+            t_g = a_g * _level(sun_z, ku, kv, kf, 1)
+            t_b = a_b * _level(sun_z, ku, kv, kf, 2)
+        if trans > 0.0:
+            gsun = 0.0
+            gsky = 0.0
+            if t_ground < 1e300:
+                gsun, gsky = _ground_light(ox + t_ground * dx, oy + t_ground * dy, tau_p, perm, iperm, sp, density,
+                                           scale, tau_col, origin, h, sun_dir, amb_k, ground_a, ground_b)
+            lr, lg, lb = _physical_background(ox, oy, oz, dx, dy, dz, t_ground, gsun, gsky, ground_albedo, tile,
+                                              tile_scale, has_texture, sun_irr, e_sky, skyview, trans_rgb, geo, atm,
+                                              ap, aerial)
+            r += trans * lr
+            g += trans * lg
+            b += trans * lb
+        return r, g, b, seen, t_r, t_g, t_b, a_r, a_g, a_b
+    # background: the ground where the ray meets it, else the sky
     if trans > 0.0:
         if t_ground < 1e300:
             gx = ox + t_ground * dx
             gy = oy + t_ground * dy
             gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h,
                                        sun_dir, amb_k, ground_a, ground_b)
-            r += trans * ground_albedo[0] * INV_PI * (sun_irr[0] * gsun + math.pi * sky_rad[0] * gsky)
-            g += trans * ground_albedo[1] * INV_PI * (sun_irr[1] * gsun + math.pi * sky_rad[1] * gsky)
-            b += trans * ground_albedo[2] * INV_PI * (sun_irr[2] * gsun + math.pi * sky_rad[2] * gsky)
+            ar, ag, ab = ground_albedo[0], ground_albedo[1], ground_albedo[2]
+            if has_texture:
+                ar, ag, ab = tile_albedo(tile, tile_scale, gx, gy)
+            r += trans * ar * INV_PI * (sun_irr[0] * gsun + math.pi * sky_rad[0] * gsky)
+            g += trans * ag * INV_PI * (sun_irr[1] * gsun + math.pi * sky_rad[1] * gsky)
+            b += trans * ab * INV_PI * (sun_irr[2] * gsun + math.pi * sky_rad[2] * gsky)
         elif has_sky:
             r += trans * sky_rad[0]
             g += trans * sky_rad[1]
             b += trans * sky_rad[2]
-    return r, g, b, seen
+    return r, g, b, seen, t_r, t_g, t_b, a_r, a_g, a_b
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -564,7 +697,8 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                   cam_pos, forward, right, true_up, tan_half, width, height, supersample,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                   albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
-                  step, jitter, seed, min_transmittance, pixels, out, alpha, ground_a, ground_b):
+                  step, jitter, seed, min_transmittance, pixels, out, alpha, ground_a, ground_b, physical, sun_z,
+                  sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb, geo, atm, ap, aerial, tint):
     """Ray-march the pixels ``pixels`` (flat indices row * width + col); writes their linear RGB radiance into
     ``out`` (height, width, 3) float32.
 
@@ -580,6 +714,9 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
     ``alpha`` (height, width) float32 receives each pixel's opacity, 1 - transmittance through the grid (before
     the ground or the sky), averaged like the radiance. ``ground_a``, ``ground_b``: the octaves of the sunlight
     reaching the ground through the cloud (``_ms_transmittance``), separate from the sun term's.
+
+    Under the physical sky (``physical``; the other arguments from ``sun_z`` on, see the module docstring),
+    ``tint`` (height, width, 6) float32 receives each pixel's ``_trace`` tint, averaged weighted by opacity.
     """
     aspect = width / height
     n_oct = oct_a.shape[0]
@@ -593,6 +730,7 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
             g = 0.0
             b = 0.0
             a = 0.0
+            q0 = q1 = q2 = q3 = q4 = q5 = 0.0  # opacity-weighted tints
             for sub_y in range(supersample):
                 yv = (1.0 - 2.0 * (row + (sub_y + 0.5) / supersample) / height) * tan_half
                 for sub_x in range(supersample):
@@ -602,16 +740,34 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                     dz = forward[2] + xv * right[2] + yv * true_up[2]
                     norm = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
                     u = _hash01(seed, row * supersample + sub_y, col * supersample + sub_x) if jitter else 0.0
-                    rr, gg, bb, tt = _trace(cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase,
-                                        density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick,
-                                        origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
-                                        albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k,
-                                        use_ambient, step, min_transmittance, ground_a, ground_b)
+                    rr, gg, bb, tt, t0, t1, t2, t3, t4, t5 = _trace(
+                        cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase, density, scale,
+                        tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick, origin, h, sun_dir, sun_irr,
+                        sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward, g_back, back_weight, oct_a,
+                        oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance, ground_a, ground_b,
+                        physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb, geo,
+                        atm, ap, aerial)
                     r += rr
                     g += gg
                     b += bb
                     a += 1.0 - tt
+                    if physical:
+                        opacity = 1.0 - tt
+                        q0 += opacity * t0
+                        q1 += opacity * t1
+                        q2 += opacity * t2
+                        q3 += opacity * t3
+                        q4 += opacity * t4
+                        q5 += opacity * t5
             out[row, col, 0] = r * inv
             out[row, col, 1] = g * inv
             out[row, col, 2] = b * inv
             alpha[row, col] = a * inv
+            if physical:
+                k = 1.0 / a if a > 0.0 else 0.0
+                tint[row, col, 0] = q0 * k
+                tint[row, col, 1] = q1 * k
+                tint[row, col, 2] = q2 * k
+                tint[row, col, 3] = q3 * k
+                tint[row, col, 4] = q4 * k
+                tint[row, col, 5] = q5 * k

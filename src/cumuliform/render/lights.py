@@ -105,12 +105,21 @@ class Sky:
 
 @dataclass(frozen=True, eq=False)
 class Ground:
-    """A Lambertian plane at z = 0; ``albedo`` RGB in [0, 1] (default a dull grassland, about 0.14)."""
+    """A Lambertian plane at z = 0; ``albedo`` RGB in [0, 1] (default a dull grassland, about 0.14), or, with
+    ``texture`` (a ``cumuliform.render.sky.GroundTexture``), the texture's albedo at every point (the light the
+    ground sends up to the clouds then takes the texture's mean)."""
 
     albedo: np.ndarray = (0.13, 0.15, 0.11)  # type: ignore[assignment]
+    texture: object | None = None
 
     def __post_init__(self) -> None:
+        from cumuliform.render.sky import GroundTexture  # sky.py builds on this module
+
         object.__setattr__(self, "albedo", _rgb("ground albedo", self.albedo, high=1.0))
+        if self.texture is not None and not isinstance(self.texture, GroundTexture):
+            raise ValueError(f"ground texture must be a cumuliform.render.sky.GroundTexture or None, got "
+                             f"{type(self.texture).__name__}")
 
     def __repr__(self) -> str:
-        return f"Ground(albedo={tuple(self.albedo.tolist())})"
+        texture = "" if self.texture is None else f", texture={self.texture!r}"
+        return f"Ground(albedo={tuple(self.albedo.tolist())}{texture})"

@@ -16,6 +16,12 @@ run. The scene (Mitsuba's scenes are plain dictionaries):
 * no sky, no ground (a ``constant`` emitter would add sky single scattering that the renderer's ambient
   approximation does not model exactly).
 
+For final frames (``render_mitsuba(..., sky=, ground=)``) the sky is a ``constant`` emitter (a uniform ``Sky``) or,
+for the physical sky (a ``sky.SkyView``), an ``envmap`` of the sky's radiance seen from the camera (without the
+sun disk: the sun stays the ``directional`` emitter, its irradiance the atmosphere's at the grid's mid height),
+and the ground a diffuse rectangle whose reflectance is the albedo or the ground texture (a repeating
+``bitmap``). Mitsuba has no haze between the camera and the scene (no aerial perspective) and no sun disk.
+
 Variant: ``llvm_ad_rgb`` only when ``DRJIT_LIBLLVM_PATH`` names an LLVM 16+ library that a child process can load
 and render with (LLVM 15 aborts inside Mitsuba, which would kill the caller), else ``scalar_rgb``.
 """
@@ -32,8 +38,26 @@ import numpy as np
 from cumuliform.render.camera import Camera
 from cumuliform.render.lights import Ground, Sky, Sun
 from cumuliform.render.renderer import RenderSettings, grid_frame
+from cumuliform.render.sky import SkyView
 
-__all__ = ["choose_variant", "mitsuba_scene", "render_mitsuba"]
+__all__ = ["choose_variant", "mitsuba_scene", "render_mitsuba", "sky_envmap", "ENVMAP_WIDTH"]
+
+ENVMAP_WIDTH = 1024
+"""Width of the physical sky's latitude-longitude map (pixels of 0.35 degrees; the height is half)."""
+
+
+def sky_envmap(view: SkyView, width: int = ENVMAP_WIDTH) -> np.ndarray:
+    """The sky's radiance without the sun disk as Mitsuba's ``envmap`` reads it, float32 (width / 2, width, 3),
+    for ``to_world = rotate(x, 90 degrees)``: Mitsuba's envmap looks up local direction
+    (sin t sin p, cos t, sin t cos p) at pixel u = 1/2 - p / 2 pi, v = t / pi (measured: +y at the top row, +z at
+    u = 1/2, +x at u = 1/4), and the rotation takes local (x, y, z) to world (x, -z, y): z up."""
+    height = width // 2
+    theta = np.pi * (np.arange(height) + 0.5) / height
+    phi = 2.0 * np.pi * (0.5 - (np.arange(width) + 0.5) / width)
+    st = np.sin(theta)[:, None]
+    world = np.stack([st * np.sin(phi)[None, :], -st * np.cos(phi)[None, :],
+                      np.broadcast_to(np.cos(theta)[:, None], (height, width))], axis=-1)
+    return np.ascontiguousarray(view.radiance(world, sun_disk=False), dtype=np.float32)
 
 _PROBE = """
 import mitsuba as mi
@@ -67,12 +91,13 @@ def mitsuba_scene(
     max_depth: int = 2,
     spp: int = 256,
     seed: int = 0,
-    sky: Sky | None = None,
+    sky: Sky | SkyView | None = None,
     ground: Ground | None = None,
     rr_depth: int | None = None,
 ) -> dict:
     """The Mitsuba scene dictionary (call after ``mitsuba.set_variant``). ``sky`` adds a constant environment
-    emitter and ``ground`` a diffuse plane at z = 0 (for final frames; the validation uses neither).
+    emitter (a ``Sky``) or the physical sky's environment map (a ``SkyView``, which also colours the sun) and
+    ``ground`` a diffuse plane at z = 0 (for final frames; the validation uses neither).
     ``rr_depth``: the path depth from which Mitsuba plays Russian roulette; None: ``max_depth`` (no roulette,
     which in dense media would trade bias-free paths for fireflies)."""
     import mitsuba as mi
@@ -105,14 +130,31 @@ def mitsuba_scene(
     }
 
     extras: dict = {}
-    if sky is not None:
+    irradiance = np.asarray(sun.irradiance, dtype=np.float64)
+    if isinstance(sky, SkyView):
+        extras["sky"] = {"type": "envmap", "bitmap": mi.Bitmap(sky_envmap(sky)),
+                         "to_world": T().rotate([1.0, 0.0, 0.0], 90.0)}
+        e0 = float(sky.atmosphere.settings.sun_irradiance)
+        irradiance = irradiance * sky.sun_irradiance(centre).astype(np.float64) / max(e0, 1e-30)
+    elif sky is not None:
         extras["sky"] = {"type": "constant", "radiance": {"type": "rgb", "value": np.asarray(sky.radiance).tolist()}}
     if ground is not None:
         reach = 50.0 * float(extent.max())
+        reflectance: dict = {"type": "rgb", "value": np.asarray(ground.albedo).tolist()}
+        texture = ground.texture
+        if texture is not None:
+            # the rectangle's uv spans [centre - reach, centre + reach]; the tile repeats every texture.scale metres
+            # from the world origin, its row 0 at the tile's min y (Mitsuba's v runs down the image)
+            tiles = 2.0 * reach / texture.scale
+            u0 = (centre[0] - reach) / texture.scale
+            v0 = (centre[1] - reach) / texture.scale
+            to_uv = mi.ScalarTransform3f().translate([u0, v0]).scale([tiles, tiles])
+            reflectance = {"type": "bitmap", "bitmap": mi.Bitmap(np.array(texture.tile)), "raw": True,
+                           "wrap_mode": "repeat", "filter_type": "bilinear", "to_uv": to_uv}
         extras["ground"] = {
             "type": "rectangle",
             "to_world": T().translate([float(centre[0]), float(centre[1]), 0.0]).scale([reach, reach, 1.0]),
-            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": np.asarray(ground.albedo).tolist()}},
+            "bsdf": {"type": "diffuse", "reflectance": reflectance},
         }
     return extras | {
         "type": "scene",
@@ -133,7 +175,7 @@ def mitsuba_scene(
         "sun": {
             "type": "directional",
             "direction": (-np.asarray(sun.direction)).tolist(),
-            "irradiance": {"type": "rgb", "value": np.asarray(sun.irradiance).tolist()},
+            "irradiance": {"type": "rgb", "value": irradiance.tolist()},
         },
         "cloud": {
             "type": "cube",
@@ -154,7 +196,7 @@ def render_mitsuba(
     spp: int = 256,
     seed: int = 0,
     variant: str | None = None,
-    sky: Sky | None = None,
+    sky: Sky | SkyView | None = None,
     ground: Ground | None = None,
     rr_depth: int | None = None,
 ) -> np.ndarray:

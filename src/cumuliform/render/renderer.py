@@ -27,13 +27,20 @@ Two shadings share one integrator (emission-absorption along each camera ray, ac
     "over" blending of the same slices (``tests/test_render.py`` checks it against a NumPy back-to-front loop).
 
 After the cloud, a ray adds ``T`` times the ground's radiance where it meets the plane z = 0, else the sky's.
+
+The sky is a ``lights.Sky`` (one radiance from every direction: the uniform model) or a ``sky.SkyView`` (the
+physical clear sky of ``cumuliform.render.sky``): then the background is the sky's radiance per direction with
+the sun disk, the sun's irradiance and the upper hemisphere's skylight follow the grid's levels (red at sunset),
+the ground is lit by the transmitted sun and the sky's irradiance (``Ground.texture`` optional), the path tracer's
+paths that leave the cloud bring back the sky's light, and the haze between the camera and the cloud or the
+ground (aerial perspective) is composited once per ray at the cloud's opacity-weighted depth.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numba
 import numpy as np
@@ -41,10 +48,13 @@ import numpy as np
 from cumuliform.grid import GridSpec
 from cumuliform.render import kernels, scatter
 from cumuliform.render.camera import Camera
+from cumuliform.render import sky_kernels
 from cumuliform.render.lights import Ground, Sky, Sun
+from cumuliform.render.sky import SkyView
 from cumuliform.validation import as_int, as_real, as_seed
 
-__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "SHADINGS", "MS_MODELS", "EXTINCTION_PER_QC"]
+__all__ = ["RenderSettings", "render", "sun_optical_depth", "grid_frame", "view_fits", "SHADINGS", "MS_MODELS",
+           "EXTINCTION_PER_QC"]
 
 SHADINGS = ("physical", "paper")
 MS_MODELS = ("path", "octaves")
@@ -251,12 +261,83 @@ class _Threads:
             numba.set_num_threads(self.before)
 
 
+VIEW_TOLERANCE_M = 2000.0
+"""How far (m) a camera may be from where its ``SkyView`` was built: the aerial-perspective table starts there.
+Horizontally the tables barely change (a 10 km move tilts the vertical by 0.09 degrees); the altitude may differ
+by 1 % (at least 10 m)."""
+
+
+def view_fits(view: SkyView, position: np.ndarray) -> bool:
+    """Whether ``view``'s tables serve a camera at ``position`` (see ``VIEW_TOLERANCE_M``)."""
+    offset = np.asarray(position, dtype=np.float64) - view.camera
+    return (math.hypot(offset[0], offset[1]) <= VIEW_TOLERANCE_M
+            and abs(offset[2]) <= max(10.0, 0.01 * abs(float(view.camera[2]))))
+
+
+class _Environment(NamedTuple):
+    """The lights as the kernels take them (``kernels`` module docstring): under the uniform model the physical
+    fields are small placeholders."""
+
+    physical: bool
+    sun_z: np.ndarray
+    sky_up_z: np.ndarray
+    e_sky: np.ndarray
+    tile: np.ndarray
+    tile_scale: float
+    has_texture: bool
+    skyview: np.ndarray
+    trans_rgb: np.ndarray
+    geo: np.ndarray
+    atm: np.ndarray
+    ap: np.ndarray
+    aerial: bool
+    below_sun: np.ndarray
+    below_sky: np.ndarray
+    below_albedo: np.ndarray
+    ground_far: np.ndarray
+
+
+def _environment(sky: Sky | SkyView | None, sun_irr: np.ndarray, sky_rad: np.ndarray, ground: Ground | None,
+                 ground_albedo: np.ndarray, origin: np.ndarray, h: float, nz: int, ny: int, nx: int,
+                 sun_dir: np.ndarray) -> _Environment:
+    """The kernels' view of the lights. Physical: the sun's irradiance and the upper sky's mean radiance at every
+    grid level (at the grid's centre column), the sky's irradiance on the ground, and what the columns under the
+    cloud receive (``kernels.below_radiance`` with the ground's mean albedo, or the lower sky without a ground)."""
+    texture = ground.texture if ground is not None else None
+    tile = np.ascontiguousarray(texture.tile if texture is not None else np.zeros((1, 1, 3), np.float32))
+    tile_scale = float(texture.scale) if texture is not None else 1.0
+    below_albedo = np.asarray(tile.reshape(-1, 3).mean(axis=0) if texture is not None else ground_albedo,
+                              dtype=np.float64)
+    if not isinstance(sky, SkyView):
+        none = np.zeros((1, 3))
+        return _Environment(False, none, none, np.zeros(3), tile, tile_scale, texture is not None,
+                            np.zeros((2, 2, 3), np.float32), np.zeros((2, 2, 3), np.float32),
+                            np.zeros(sky_kernels.N_GEO), np.zeros(sky_kernels.N_ATM),
+                            np.zeros((2, 2, 2, 6), np.float32), False, sun_irr, sky_rad, below_albedo, np.zeros(3))
+    t = sky.tables
+    scale = sun_irr / t.geo[sky_kernels.G_E0]
+    z = origin[2] + (np.arange(nz) + 0.5) * h
+    centre = origin[:2] + 0.5 * h * np.array([nx, ny])
+    levels = np.column_stack([np.full(nz, centre[0]), np.full(nz, centre[1]), z])
+    sun_z = np.ascontiguousarray(sky.sun_irradiance(levels) * scale, dtype=np.float64)
+    light = sky.skylight(np.append(z, 0.0))
+    sky_up_z = np.ascontiguousarray(light.upper[:-1], dtype=np.float64)
+    e_sky = np.asarray(light.irradiance[-1], dtype=np.float64)
+    e_sun_ground = sky.sun_irradiance(np.array([centre[0], centre[1], 0.0])).astype(np.float64) * scale
+    below_sky = e_sky / math.pi if ground is not None else np.asarray(light.lower[0], dtype=np.float64)
+    # the unshadowed ground outside the grid's footprint, for paths that leave the grid downward
+    ground_far = below_albedo / math.pi * (e_sun_ground * max(sun_dir[2], 0.0) + e_sky)
+    return _Environment(True, sun_z, sky_up_z, e_sky, tile, tile_scale, texture is not None, t.skyview,
+                        t.trans_rgb, t.geo, t.atm, t.ap, sky.atmosphere.settings.aerial_perspective, e_sun_ground,
+                        below_sky, below_albedo, ground_far)
+
+
 def render(
     density: np.ndarray,
     grid: object,
     camera: Camera,
     sun: Sun | None = None,
-    sky: Sky | None = None,
+    sky: Sky | SkyView | None = None,
     ground: Ground | None = None,
     shading: Literal["physical", "paper"] = "physical",
     settings: RenderSettings | None = None,
@@ -267,7 +348,10 @@ def render(
     grid:    the ``cumuliform.grid.GridSpec`` of the density.
     camera:  a ``Camera``.
     sun, sky, ground: the lights; None leaves one out (no sun: no direct light; no sky: black background and no
-             ambient; no ground: rays and ambient from below see the sky).
+             ambient; no ground: rays and ambient from below see the sky). ``sky`` is a uniform ``Sky`` or the
+             physical sky of ``cumuliform.render.sky`` (``Atmosphere(...).view(camera.position, sun.direction)``);
+             with it, ``sun`` is the sun above the atmosphere (its direction must be the view's) and the
+             atmosphere colours its light.
     shading: ``"physical"`` (default) or ``"paper"`` (see the module docstring).
     settings: ``RenderSettings`` (defaults if None).
     """
@@ -275,9 +359,18 @@ def render(
     origin, h = grid_frame(grid, d.shape)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a cumuliform.render.Camera, got {type(camera).__name__}")
-    for name, value, kind in (("sun", sun, Sun), ("sky", sky, Sky), ("ground", ground, Ground)):
+    for name, value, kind in (("sun", sun, Sun), ("sky", sky, (Sky, SkyView)), ("ground", ground, Ground)):
         if value is not None and not isinstance(value, kind):
-            raise ValueError(f"{name} must be a cumuliform.render.{kind.__name__} or None, got {type(value).__name__}")
+            names = " or ".join(f"cumuliform.render.{k.__name__}" for k in (kind if isinstance(kind, tuple) else (kind,)))
+            raise ValueError(f"{name} must be a {names} or None, got {type(value).__name__}")
+    if isinstance(sky, SkyView):
+        if sun is not None and float(np.dot(sun.direction, sky.sun_direction)) < 1.0 - 1e-9:
+            raise ValueError(f"sun direction {tuple(np.round(sun.direction, 4))} must be the physical sky's "
+                             f"{tuple(np.round(sky.sun_direction, 4))} (build the view with this sun)")
+        if not view_fits(sky, camera.position):
+            raise ValueError(f"the physical sky's view was built for a camera at {tuple(sky.camera.round(1))}, too "
+                             f"far from this camera at {tuple(camera.position.round(1))}: build it with "
+                             "Atmosphere.view(camera.position, sun.direction)")
     if shading not in SHADINGS:
         raise ValueError(f"shading must be one of {SHADINGS}, got {shading!r}")
     if settings is None:
@@ -311,9 +404,14 @@ def render(
 
     sun_dir = np.array(sun.direction if sun is not None else (0.0, 0.0, 1.0), dtype=np.float64)
     sun_irr = np.array(sun.irradiance if sun is not None else np.zeros(3), dtype=np.float64)
-    sky_rad = np.array(sky.radiance if sky is not None else np.zeros(3), dtype=np.float64)
+    sky_rad = np.array(sky.radiance if isinstance(sky, Sky) else np.zeros(3), dtype=np.float64)
     ground_albedo = np.array(ground.albedo if ground is not None else np.zeros(3), dtype=np.float64)
-    use_ambient = sky is not None or ground is not None
+    env = _environment(sky, sun_irr, sky_rad, ground, ground_albedo, origin, h, *d.shape, sun_dir)
+    path_traced = (shading == "physical" and settings.multiple_scattering and settings.ms_model == "path" and k > 0.0
+                   and (env.physical or (sun is not None and float(sun_irr.max()) > 0.0)))
+    # under the physical sky the path tracer carries the sky's and the ground's light on the cloud (all orders);
+    # the march's ambient term, an isotropic-phase approximation of their first scattering, would count it twice
+    use_ambient = (sky is not None or ground is not None) and not (path_traced and env.physical)
 
     with _Threads(settings.threads):
         if sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0:
@@ -321,17 +419,19 @@ def render(
         else:
             perm, iperm, sp = _sweep_layout(sun_dir)
             tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
-        if amb_k > 0.0 and use_ambient:
+        if amb_k > 0.0 and (sky is not None or ground is not None):  # also the ground's sky occlusion
             tau_up, tau_col = kernels.column_optical_depth(d, k, h)
         else:
             tau_up = np.zeros((1, 1, 1), dtype=np.float32)
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
-        below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, sun_irr, sky_rad,
-                                       ground_albedo, ground is not None, amb_k, ground_a, ground_b)
+        below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, env.below_sun,
+                                       env.below_sky, env.below_albedo, ground is not None, amb_k, ground_a,
+                                       ground_b)
         occ = kernels.occupancy(d, kernels.BRICK)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
         alpha = np.empty((camera.height, camera.width), dtype=np.float32)
+        tint = np.zeros((camera.height, camera.width, 6) if env.physical else (1, 1, 6), dtype=np.float32)
 
         def march(pixels: np.ndarray, supersample: int) -> None:
             kernels.render_kernel(
@@ -341,7 +441,8 @@ def render(
                 sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
                 settings.albedo, g_f, g_b, w_b, oct_a, oct_b, oct_c, settings.octave_extinction == 0.5, amb_k,
                 use_ambient, step, jitter, settings.seed, settings.min_transmittance, pixels, out, alpha,
-                ground_a, ground_b,
+                ground_a, ground_b, env.physical, env.sun_z, env.sky_up_z, env.e_sky, env.tile, env.tile_scale,
+                env.has_texture, env.skyview, env.trans_rgb, env.geo, env.atm, env.ap, env.aerial, tint,
             )
 
         march(np.arange(camera.width * camera.height, dtype=np.int64), settings.supersample)
@@ -349,11 +450,54 @@ def render(
             edges = _edge_pixels(out, settings.antialias_budget, ANTIALIAS_SUPERSAMPLE)
             if edges.size:
                 march(edges, ANTIALIAS_SUPERSAMPLE)
-        if (shading == "physical" and settings.multiple_scattering and settings.ms_model == "path"
-                and sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0):
-            ms = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha, out)
-            out += ms[..., None] * sun_irr.astype(np.float32)[None, None, :]
+        if path_traced:
+            ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha, out,
+                                      env, below, ground is not None)
+            if env.physical:
+                out += ms[..., None] * tint[..., :3] + ms_sky * tint[..., 3:]
+            else:
+                out += ms[..., None] * sun_irr.astype(np.float32)[None, None, :]
+        if env.physical and sky.atmosphere.settings.sun_disk:
+            _add_sun_disk(out, alpha, camera, sky, ground is not None)
     return out
+
+
+SUN_DISK_SUPERSAMPLE = 4
+"""Rays per axis through the pixels the sun disk touches (its edge is a step from the sky to 10^4 times it)."""
+
+
+def _add_sun_disk(out: np.ndarray, alpha: np.ndarray, camera: Camera, sky: SkyView, has_ground: bool) -> None:
+    """Add the sun disk (``SkyView.radiance`` with the disk minus without) to the pixels it covers, seen through
+    the cloud's transmittance and hidden by the ground plane, with n x n rays per pixel. After the march, so
+    the anti-aliasing's choice of pixels sees the clouds' edges, not the disk's."""
+    forward, right, true_up = camera.basis()
+    s = sky.sun_direction
+    ahead = float(np.dot(s, forward))
+    if ahead <= 0.0:
+        return
+    tan_half = math.tan(math.radians(camera.fov_deg) / 2.0)
+    aspect = camera.width / camera.height
+    col = (float(np.dot(s, right)) / ahead / (tan_half * aspect) + 1.0) * 0.5 * camera.width - 0.5
+    row = (1.0 - float(np.dot(s, true_up)) / ahead / tan_half) * 0.5 * camera.height - 0.5
+    radius = sky.atmosphere.settings.sun_angular_diameter * 0.5
+    reach = math.tan(math.radians(radius)) / (2.0 * tan_half / camera.height) / ahead**2 + 2.0
+    r0, r1 = max(int(math.floor(row - reach)), 0), min(int(math.ceil(row + reach)) + 1, camera.height)
+    c0, c1 = max(int(math.floor(col - reach)), 0), min(int(math.ceil(col + reach)) + 1, camera.width)
+    if r0 >= r1 or c0 >= c1:
+        return
+    n = SUN_DISK_SUPERSAMPLE
+    sub = (np.arange(n) + 0.5) / n
+    rows = (np.arange(r0, r1)[:, None] + sub[None, :]).reshape(-1)
+    cols = (np.arange(c0, c1)[:, None] + sub[None, :]).reshape(-1)
+    x = (2.0 * cols / camera.width - 1.0) * tan_half * aspect
+    y = (1.0 - 2.0 * rows / camera.height) * tan_half
+    d = forward + x[None, :, None] * right + y[:, None, None] * true_up
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    disk = sky.radiance(d, sun_disk=True) - sky.radiance(d, sun_disk=False)
+    if has_ground and camera.position[2] > 0.0:
+        disk[d[..., 2] < 0.0] = 0.0
+    disk = disk.reshape(r1 - r0, n, c1 - c0, n, 3).mean(axis=(1, 3))
+    out[r0:r1, c0:c1] += (1.0 - alpha[r0:r1, c0:c1, None]) * disk
 
 
 def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
@@ -380,11 +524,14 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
                  origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, settings: RenderSettings,
-                 alpha: np.ndarray, march: np.ndarray) -> np.ndarray:
+                 alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
+                 has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
     of n x n pixels, smoothed per unit opacity by a cross-bilateral filter guided by the march's (noise-free)
     radiance per unit opacity (``_bilateral``), then per pixel its opacity times the bilinear interpolation of the
-    cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march)."""
+    cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march). Under the
+    physical sky also the multiply scattered sky and ground light (height, width, 3), filtered the same way;
+    else None."""
     height, width = alpha.shape
     block = max(1, math.ceil(math.sqrt(width * height / settings.ms_pixels)))
     rows, cols = -(-height // block), -(-width // block)
@@ -400,12 +547,15 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
     forward, right, true_up = camera.basis()
     ms = np.empty((rows, cols), dtype=np.float32)
+    sky = np.zeros((rows, cols, 3) if env.physical else (1, 1, 3), dtype=np.float32)
     samples = max(1, min(settings.ms_samples, settings.ms_paths // max(1, int(occupied.sum()))))
     scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
                       settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
                       back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
                       math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
-                      settings.seed, occupied, ms)
+                      settings.seed, occupied, ms, env.physical, env.skyview, env.geo, below, has_ground,
+                      env.ground_far, sky)
+    channels = [ms] + ([sky[..., c] for c in range(3)] if env.physical else [])
     # cell opacity: the mean over the cell's pixels inside the image
     inside = np.zeros_like(pad)
     inside[:height, :width] = 1.0
@@ -415,15 +565,21 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
         lum[:height, :width] = march.sum(axis=2)
         cell_lum = lum.reshape(rows, block, cols, block).sum(axis=(1, 3)) / inside.reshape(
             rows, block, cols, block).sum(axis=(1, 3))
-        guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
-        per_alpha = _bilateral(ms, cell_alpha, guide, settings.ms_filter, MS_FILTER_RANGE)
+        if env.physical:  # no ambient term in the march: floor the guide where the sun does not reach
+            floor = float(env.sky_up_z.sum(axis=1).mean())
+            guide = np.log(np.maximum(cell_lum / np.maximum(cell_alpha, 1e-6), floor))
+        else:
+            guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
+        per_alpha = [_bilateral(c, cell_alpha, guide, settings.ms_filter, MS_FILTER_RANGE) for c in channels]
     else:
-        per_alpha = np.divide(ms, cell_alpha, out=np.zeros_like(ms), where=cell_alpha > 1e-6)
+        per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
     if block == 1:
-        return alpha * per_alpha
-    v = (np.arange(height) + 0.5) / block - 0.5
-    u = (np.arange(width) + 0.5) / block - 0.5
-    return alpha * _bilinear_rows_cols(per_alpha, v, u)
+        images = [alpha * c for c in per_alpha]
+    else:
+        v = (np.arange(height) + 0.5) / block - 0.5
+        u = (np.arange(width) + 0.5) / block - 0.5
+        images = [alpha * _bilinear_rows_cols(c, v, u) for c in per_alpha]
+    return images[0], (np.stack(images[1:], axis=-1) if env.physical else None)
 
 
 def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, sigma_range: float) -> np.ndarray:

@@ -23,6 +23,13 @@ vertex is the march's (``kernels.sun_depth_at``: the swept grid plus the segment
 roulette on the path weight times the vertex's scaled sun transmittance ends paths that wander deep into a cloud
 (unbiased: survivors are reweighted). Every pixel has its own random stream, seeded from (seed, pixel): the
 image does not depend on the thread count.
+
+Under the physical sky (``physical``) a path that leaves the grid after any vertex also brings the light it
+finds there (RGB): the sky view's radiance in its direction, or the lit ground's (``below``, the radiance under
+each grid column; ``ground_far`` outside the grid's footprint) where it heads down to the ground. That is all the
+light of the sky and the ground scattered by the cloud, once (from the first vertex, in the true medium with the
+true phase function) or more; the camera march then has no ambient term. Evaluating it draws no random numbers,
+so the sun's estimate is the same path for path with it or without.
 """
 
 from __future__ import annotations
@@ -32,7 +39,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from cumuliform.render.kernels import _axis, _hg, _trilinear, box_interval, sun_depth_at
+from cumuliform.render import sky_kernels as SK
+from cumuliform.render.kernels import _axis, _bilinear_plane, _hg, _trilinear, box_interval, sun_depth_at
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
 
@@ -183,25 +191,55 @@ def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scal
 
 
 @njit(cache=True, fastmath=True)
+def _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground, ground_far):
+    """(r, g, b) radiance a path leaving the grid at ``o`` along ``d`` finds: the lit ground (bilinear in
+    ``below`` inside the grid's footprint, ``ground_far`` outside) where it heads down, else the sky view's."""
+    if has_ground and dz < 0.0:
+        t = -oz / dz
+        ny, nx = below.shape[1], below.shape[2]
+        ux = (ox + t * dx - origin[0]) / h
+        uy = (oy + t * dy - origin[1]) / h
+        if 0.0 <= ux <= nx and 0.0 <= uy <= ny:
+            i0, i1, fx = _axis(ux - 0.5, nx)
+            j0, j1, fy = _axis(uy - 0.5, ny)
+            return (_bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx), _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx),
+                    _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx))
+        return ground_far[0], ground_far[1], ground_far[2]
+    return SK.sky_rgb(skyview, geo, dx, dy, dz)
+
+
+@njit(cache=True, fastmath=True)
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, h, lo, hi, tau_p, perm, iperm, sp,
-             sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s):
-    """Multiply scattered sun radiance (per unit irradiance) along one camera ray (see the module docstring)."""
+             sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, physical,
+             skyview, geo, below, has_ground, ground_far):
+    """(multiply scattered sun radiance per unit irradiance, multiply scattered sky radiance r, g, b, state)
+    along one camera ray (see the module docstring; the sky's only when ``physical``)."""
     inv_h = 1.0 / h
     sx = sun_dir[0]
     sy = sun_dir[1]
     sz = sun_dir[2]
     radiance = 0.0
+    sky_r = 0.0
+    sky_g = 0.0
+    sky_b = 0.0
     weight = 1.0
     for depth in range(MAX_DEPTH):
         scaled = depth >= 2
         t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
         t0 = max(t0, 0.0)
-        if t1 <= t0:
-            break
+        t = -1.0
+        sigma = 0.0
         k = f if scaled else 1.0
-        t, sigma, state = _free_flight(ox, oy, oz, dx, dy, dz, t0, t1, density, scale * k, maj, k, brick, origin, h,
-                                       state)
-        if t < 0.0:
+        if t1 > t0:
+            t, sigma, state = _free_flight(ox, oy, oz, dx, dy, dz, t0, t1, density, scale * k, maj, k, brick, origin,
+                                           h, state)
+        if t < 0.0:  # the path leaves the grid
+            if physical and depth >= 1:
+                er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
+                                              ground_far)
+                sky_r += weight * er
+                sky_g += weight * eg
+                sky_b += weight * eb
             break
         ox += t * dx
         oy += t * dy
@@ -234,17 +272,19 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
         else:
             g = g_back if u1 < back_weight else g_forward
         dx, dy, dz = _turn(dx, dy, dz, _hg_cos(g, u2), 2.0 * math.pi * u3)
-    return radiance, state
+    return radiance, sky_r, sky_g, sky_b, state
 
 
 @njit(cache=True, fastmath=True, parallel=True)
 def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back,
               back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right, true_up, tan_half,
-              width, height, block, samples, seed, occupied, out):
+              width, height, block, samples, seed, occupied, out, physical, skyview, geo, below, has_ground,
+              ground_far, sky_out):
     """Multiply scattered radiance per unit sun irradiance, float32 ``out`` (ceil(height / block),
     ceil(width / block)): each cell averages ``samples`` paths through uniformly random points of its block of
     ``block`` x ``block`` image pixels (clipped at the image's edge). Cells whose ``occupied`` flag is 0 (no
-    cloud along any of their rays) are 0."""
+    cloud along any of their rays) are 0. With ``physical``, ``sky_out`` (rows, cols, 3) receives the multiply
+    scattered sky and ground light (RGB radiance)."""
     nz, ny, nx = density.shape
     lo = np.array([origin[0], origin[1], origin[2]])
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
@@ -254,6 +294,9 @@ def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun
         for q in range(cols):
             if occupied[r, q] == 0:
                 out[r, q] = 0.0
+                if physical:
+                    for c in range(3):
+                        sky_out[r, q, c] = 0.0
                 continue
             y0 = r * block
             x0 = q * block
@@ -261,6 +304,9 @@ def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun
             bw = min(block, width - x0)
             state = _seed(seed, r, q)
             acc = 0.0
+            acc_r = 0.0
+            acc_g = 0.0
+            acc_b = 0.0
             for _ in range(samples):
                 state, u1 = _uniform(state)
                 state, u2 = _uniform(state)
@@ -270,9 +316,16 @@ def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun
                 dy = forward[1] + xv * right[1] + yv * true_up[1]
                 dz = forward[2] + xv * right[2] + yv * true_up[2]
                 n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-                radiance, state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state,
-                                           density, scale, maj, brick, origin, h, lo, hi, tau_p, perm, iperm, sp,
-                                           sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s,
-                                           g_forward_s, back_weight_s)
+                radiance, er, eg, eb, state = _ms_path(
+                    cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, brick,
+                    origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight, f,
+                    albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far)
                 acc += radiance
+                acc_r += er
+                acc_g += eg
+                acc_b += eb
             out[r, q] = np.float32(acc / samples)
+            if physical:
+                sky_out[r, q, 0] = np.float32(acc_r / samples)
+                sky_out[r, q, 1] = np.float32(acc_g / samples)
+                sky_out[r, q, 2] = np.float32(acc_b / samples)

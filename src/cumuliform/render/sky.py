@@ -211,6 +211,8 @@ class SkySettings:
     """Coefficient u of the sun disk's linear limb darkening 1 - u (1 - cos); 0: a uniform disk."""
     sun_disk: bool = True
     """Draw the sun disk in the background."""
+    aerial_perspective: bool = True
+    """Renders composite the haze between the camera and the clouds or the ground (``render``)."""
     max_distance: float = 60_000.0
     """Range of the aerial-perspective table, m (farther scene points are clamped to it)."""
     skylight_height: float = 20_000.0
@@ -228,7 +230,7 @@ class SkySettings:
         }
         for name, (low, high) in checks.items():
             object.__setattr__(self, name, as_real(f"sky.{name}", getattr(self, name), low, high))
-        for name in ("multiple_scattering", "sun_disk"):
+        for name in ("multiple_scattering", "sun_disk", "aerial_perspective"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"sky.{name} must be true or false, got {getattr(self, name)!r}")
         if self.skylight_height >= self.atmosphere_height:
