@@ -73,6 +73,10 @@ RULE_CASES = [
     ('[map]\nresolution = "8193x8192"\n', "map", "resolution", "8193 x 8192 = 67,117,056"),
     ('[map]\nimage = "a.png"\n', "map", "image", 'no image with kind = "fbm"'),
     ('[map]\nkind = "image"\nimage = "huge.png"\n', "map", "image", "8193x8192 = 67,117,056"),
+    ("[sky]\nturbidity = 3\naerosol_optical_depth = 0.2\n", "sky", "turbidity", "not set together"),
+    ("[sky]\nground_albedo = [0.1, 0.2]\n", "sky", "ground_albedo", "3 albedos (red, green, blue), not 2"),
+    ('[sky]\nground_texture = "image"\n', "sky", "ground_image", 'a path to a picture'),
+    ('[sky]\nground_image = "a.png"\n', "sky", "ground_image", 'not set with ground_texture = "none"'),
 ]
 
 

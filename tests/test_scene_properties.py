@@ -18,6 +18,7 @@ from cumuliform.mapping import MappingParams
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.render.camera import CameraParams
 from cumuliform.render.params import RenderParams
+from cumuliform.render.sky_params import SkyParams
 from cumuliform.scene import MapSpec, PaperReference, Scene, SceneError, parse_scene, scene_to_toml
 from cumuliform.scene._toml import toml_value
 from cumuliform.scene.schema import table_classes
@@ -135,6 +136,21 @@ def cameras(draw) -> CameraParams:
 
 
 @st.composite
+def skies(draw) -> SkyParams:
+    """[sky] tables: either model, the haze as an optical depth, a turbidity or neither, every ground texture."""
+    haze = draw(st.sampled_from(["default", "aod", "turbidity"]))
+    texture = draw(st.sampled_from(["none", "noise", "image"]))
+    return SkyParams(model=draw(st.sampled_from(["physical", "uniform"])),
+                     aerosol_optical_depth=draw(_unit(0, 5)) if haze == "aod" else None,
+                     turbidity=draw(_unit(1, 10)) if haze == "turbidity" else None,
+                     ground_altitude_m=draw(_unit(-500, 10_000)),
+                     ground_albedo=tuple(draw(_unit()) for _ in range(3)), ground_texture=texture,
+                     ground_image="paint.png" if texture == "image" else None,
+                     texture_scale_m=draw(_unit(1, 1e7)), texture_contrast=draw(_unit()),
+                     sun_disk=draw(st.booleans()), aerial_perspective=draw(st.booleans()))
+
+
+@st.composite
 def scenes(draw, source: Path) -> Scene:
     """Scenes with every key drawn from its allowed values. The atmosphere's vertical physics keeps its defaults
     (condensation at step 353, 100 km at 3569) so that the steps can be drawn to fit; everything else varies."""
@@ -190,7 +206,7 @@ def scenes(draw, source: Path) -> Scene:
         return Scene(name=name, description=draw(TEXT), figure=draw(st.one_of(st.none(), st.integers(1, 2**63 - 1))),
                      steps=steps, seed=draw(st.integers(0, 2**63 - 1)), map=map_spec, atmosphere=atmosphere,
                      mapping=mapping, primitive=primitive, render=render, paper=paper, wind=wind,
-                     camera=draw(cameras()), source=source)
+                     camera=draw(cameras()), sky=draw(skies()), source=source)
     except ParameterError:  # a size rule across tables (e.g. Mitsuba samples or pixels of the whole animation)
         assume(False)
         raise
@@ -214,6 +230,16 @@ def test_a_valid_render_table_builds_the_renderers_objects(params):
     settings_ = params.settings(threads=1)
     assert settings_.octaves == params.octaves
     params.lights()
+
+
+@settings(max_examples=60, deadline=None)
+@given(skies(), st.builds(RenderParams, sun_strength=_unit(0, 1000)))
+def test_a_valid_sky_table_builds_the_atmosphere_and_the_ground(picture, sky, render):
+    """What [sky] accepts at load, the sky's settings and the ground texture accept later."""
+    settings_ = sky.settings(render)
+    assert settings_.sun_irradiance == render.sun_strength and 0 <= settings_.aerosol_optical_depth <= 5
+    ground = sky.ground(picture.parent)
+    assert (ground.texture is None) == (sky.ground_texture == "none")
 
 
 @settings(max_examples=60, deadline=None)

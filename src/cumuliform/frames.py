@@ -24,9 +24,10 @@ from cumuliform.export.base import FrameSizes, Output
 from cumuliform.grid import GridSpec
 from cumuliform.hybrid import HybridSimulation
 from cumuliform.render import tonemap
-from cumuliform.render.registry import RENDERERS, Lights
+from cumuliform.render.registry import RENDERERS
 from cumuliform.render.camera import Camera, CameraParams
 from cumuliform.render.params import RenderParams
+from cumuliform.render.sky_params import SceneLights
 from cumuliform.render.points import draw_particles, transmittance_to_points
 from cumuliform.volume import SplatWorkspace, animation_grid, sample_steps, splat_with_loss, weighted_mean
 
@@ -94,8 +95,8 @@ class FrameEvaluation:
             started = time.perf_counter()
             job = self.job
             camera = job.camera(self.cloud.step)
-            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, camera, job.lights, job.params,
-                                                              self.threads, self.cloud.step)
+            self._hdr = RENDERERS[job.params.renderer].render(density, self.grid, camera, job.lights(camera),
+                                                              job.params, self.threads, self.cloud.step)
             if job.params.vapour:
                 self._draw_vapour(camera, density)
             self.timings["render"] += time.perf_counter() - started
@@ -125,16 +126,20 @@ class FrameJob:
     ceiling: float
     """The most cloud water a voxel may hold (``HybridSimulation.max_cloud_water``)."""
     camera_params: CameraParams = field(default_factory=CameraParams)
-    lights: Lights = field(init=False)
+    lights: SceneLights = field(init=False)
+    """The lights for a camera (the scene's [sky] with the [render] sun; the sky's tables built once for a still
+    camera)."""
     _still: Camera | None = field(default=None, init=False, repr=False)
     _buffers: StepBuffers | None = field(default=None, repr=False, compare=False)
     _workspace: SplatWorkspace | None = field(default=None, repr=False, compare=False)
     _grids: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        self.lights = self.params.lights()
+        scene = self.sim.scene
+        self.lights = SceneLights(scene.sky, self.params, scene.source.parent if scene.source else None)
         if not self.camera_params.moves:  # built once: one camera for the whole animation
             self._still = self.camera_params.camera(self.grid, self.params.width, self.params.height)
+            self.lights(self._still)
 
     def camera(self, step: int) -> Camera:
         """The camera of ``step`` (the same every step unless the [camera] table has a path)."""

@@ -46,8 +46,8 @@ class RenderParams(Declared, table="render"):
     frames: tuple[int, ...] = key((), "Exactly these steps instead of start_step, end_step and every_steps (e.g. the "
                                       "paper's frames).", unit="steps", low=0, noun="steps")
     shading: Literal["physical", "paper"] = key(
-        "physical", '"physical": single scattering, two-lobe phase, multiple-scattering octaves, sky; "paper": the '
-                    "paper's emission-absorption with primary scattering (docs/rendering.md).")
+        "physical", '"physical": single scattering, two-lobe phase, path-traced multiple scattering, sky and ground '
+                    'light; "paper": the paper\'s emission-absorption with primary scattering (docs/rendering.md).')
     renderer: Literal["builtin", "mitsuba"] = key(
         "builtin", '"builtin": cumuliform\'s fast renderer (about a second a frame); "mitsuba": Mitsuba 3 path '
                    "tracing with full multiple scattering, sky and ground, for final-quality frames (minutes a "
@@ -62,9 +62,10 @@ class RenderParams(Declared, table="render"):
     sun_azimuth_deg: float = key(200.0, "Sun direction, clockwise from +y (north); 90 = +x, east.",
                                  unit="degrees", low=-360.0, high=360.0)
     sun_strength: float = key(math.pi, "Sun irradiance scale (pi: a white surface facing the sun has radiance "
-                                       "about 1).", low=0.0, high=1000.0)
-    sky_strength: float = key(0.3, "Sky radiance scale (pale blue; 0.3 gives a bright afternoon sky at the default "
-                                   "exposure).", low=0.0, high=1000.0)
+                                       "about 1); with [sky] model = \"physical\", the sun above the atmosphere, "
+                                       "which also lights the sky.", low=0.0, high=1000.0)
+    sky_strength: float = key(0.3, "Sky radiance scale of [sky] model = \"uniform\" (pale blue; 0.3 gives a "
+                                   "bright afternoon sky at the default exposure).", low=0.0, high=1000.0)
     ground: bool = key(True, "Draw a ground plane (z = 0) with the clouds' shadows.")
     vapour: bool = key(False, "Draw the water-vapour particles (light, small) and the condensation particles "
                               "(brighter), seen through the clouds in front of them, as the paper's Figure 5 does.")
@@ -121,6 +122,7 @@ class RenderParams(Declared, table="render"):
         return steps
 
     def lights(self) -> tuple[Sun, Sky, Ground | None]:
+        """The uniform model's lights (``[sky] model = "uniform"``; ``sky_params.SceneLights`` builds a scene's)."""
         sun = Sun(direction=sun_direction(self.sun_elevation_deg, self.sun_azimuth_deg), strength=self.sun_strength)
         return sun, Sky(strength=self.sky_strength), Ground() if self.ground else None
 

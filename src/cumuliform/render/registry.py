@@ -13,12 +13,10 @@ import numpy as np
 
 from cumuliform.grid import GridSpec
 from cumuliform.render.camera import Camera
-from cumuliform.render.lights import Ground, Sky, Sun  # noqa: F401 (Ground: in Lights)
 from cumuliform.render.params import RenderParams
+from cumuliform.render.sky_params import Lights
 
 __all__ = ["RENDERERS", "Lights", "Renderer"]
-
-Lights = tuple[Sun, Sky, "Ground | None"]
 
 
 @dataclass(frozen=True)
@@ -28,7 +26,8 @@ class Renderer:
     """render(density, grid, camera, lights, params, threads, seed) -> (height, width, 3) float32 radiance."""
     bytes_per_pixel: int
     """Scratch memory per pixel and per voxel (measured with tracemalloc for the builtin renderer: rays, linear
-    and tone-mapped images; optical depths towards the sun and up, a reordered density)."""
+    and tone-mapped images; optical depths towards the sun and up, a reordered density; under the physical sky 24
+    bytes a pixel more for the haze and sun tints)."""
     bytes_per_voxel: int
 
     def memory(self, pixels: int, voxels: int) -> int:
@@ -51,6 +50,6 @@ def _mitsuba(density, grid, camera, lights, params, threads, seed) -> np.ndarray
 
 
 RENDERERS: dict[str, Renderer] = {
-    "builtin": Renderer("builtin", _builtin, 136, 12),
-    "mitsuba": Renderer("mitsuba", _mitsuba, 136, 12),  # Mitsuba's own memory is its own; ours is the same scratch
+    "builtin": Renderer("builtin", _builtin, 160, 12),
+    "mitsuba": Renderer("mitsuba", _mitsuba, 160, 12),  # Mitsuba's own memory is its own; ours is the same scratch
 }

@@ -41,6 +41,7 @@ from cumuliform.mapping import MappingParams
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.render.camera import CameraParams
 from cumuliform.render.params import RenderParams
+from cumuliform.render.sky_params import SkyParams
 from cumuliform.wind import WindProfile
 
 __all__ = ["DEFAULT_RESOLUTION", "MAP_KINDS", "MAX_PIXEL_FRAMES", "MAX_RECORD_BYTES", "MAX_STEPS", "MapSpec",
@@ -223,6 +224,7 @@ class Scene(Declared, table="scene"):
     paper: PaperReference = table(PaperReference)
     wind: WindProfile = table(WindProfile)
     camera: CameraParams = table(CameraParams)
+    sky: SkyParams = table(SkyParams)
     source: Path | None = field(default=None, compare=False, repr=False)
     """The file this scene was read from (None when built in code); relative image paths start at its folder."""
 
