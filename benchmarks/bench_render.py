@@ -32,8 +32,11 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from cumuliform.render import Camera, Ground, RenderSettings, Sky, Sun, render
+from dataclasses import replace
+
+from cumuliform.render import Camera, RenderSettings, Sky, Sun, render
 from cumuliform.render.camera import content_bounds
+from cumuliform.render.sky_params import SceneLights
 from cumuliform.grid import GridSpec
 
 SUN_SIDE = (-0.5, -0.4, 0.75)
@@ -198,10 +201,13 @@ def equal_error(density, grid, camera, sun, halves, mask, spp, variant, ours, re
 
 
 def antialiasing(repeat: int) -> dict:
-    """fig5's last step at 160x90 (sky and ground on): the default against 4x4 supersampling, and the march's cost
-    with and without the adaptive pass (octave shading, so that the path tracer's cost does not hide it)."""
-    density, grid, sun, sky, ground = _fig5()
+    """fig5's last step at 160x90 (the uniform sky and the ground): the default against 4x4 supersampling, and the
+    march's cost with and without the adaptive pass (octave shading, so that the path tracer's cost does not hide
+    it)."""
+    scene, grid, frame_density = _fig5(numba.get_num_threads())
+    density = frame_density()
     camera = Camera.view(grid, "side", width=160, height=90)
+    sun, sky, ground = SceneLights(replace(scene.sky, model="uniform"), scene.render)(camera)
     out = {}
     for label, base in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves"))):
         render(density, grid, camera, sun, sky, ground, settings=base)
@@ -217,53 +223,59 @@ def antialiasing(repeat: int) -> dict:
     return out
 
 
-def _fig5():
-    from cumuliform import default_primitive
+def _fig5(threads: int):
+    """(scene, grid, frame_density): fig5 and its animation's grid as a run builds them, and a function that
+    evaluates its last step and splats it (``frames.FrameEvaluation``'s work for a frame's density)."""
+    from cumuliform.frames import simulation_grid
     from cumuliform.hybrid import HybridSimulation
     from cumuliform.scene import load_scene
-    from cumuliform.volume import animation_grid, cloud_water_ceiling, frame_density
+    from cumuliform.volume import SplatWorkspace, splat_with_loss
 
     scene = load_scene("fig5")
-    sim = HybridSimulation.build(scene, primitive=default_primitive())
-    grid = animation_grid(sim, [sim.steps], max_voxels=scene.render.max_voxels)
-    density = frame_density(sim, sim.steps, grid, ceiling=cloud_water_ceiling(sim)).density
-    sun, sky, ground = scene.render.lights()
-    return density, grid, sun, sky, ground
+    sim = HybridSimulation.build(scene)
+    step = sim.steps
+    grid = simulation_grid(sim, [step], scene.render.max_voxels)
+    buffers = sim.step_buffers()
+    workspace = SplatWorkspace(threads, grid.n_voxels)
+    out = np.empty(grid.shape, np.float32)
+    ceiling = np.float32(sim.max_cloud_water())
+
+    def frame_density() -> np.ndarray:
+        cloud = sim.step(step, buffers)
+        splat = splat_with_loss(cloud.positions, cloud.weights, grid, threads, out, workspace).density
+        return np.minimum(splat, ceiling, out=splat)
+
+    frame_density.particles = sim.mapper.count(step)  # type: ignore[attr-defined]
+    return scene, grid, frame_density
 
 
 def timing(repeat: int) -> dict:
-    """Splat + render of fig5's last step at 1280x720, side view, the scene's lights, default settings."""
-    from cumuliform import default_primitive
-    from cumuliform.hybrid import HybridSimulation
-    from cumuliform.scene import load_scene
-    from cumuliform.volume import FrameBuffers, animation_grid, cloud_water_ceiling, frame_density
-
-    scene = load_scene("fig5")
-    sim = HybridSimulation.build(scene, primitive=default_primitive())
-    step = sim.steps
-    grid = animation_grid(sim, [step], max_voxels=scene.render.max_voxels)
-    buffers = FrameBuffers.for_simulation(sim)
-    density = np.empty(grid.shape, np.float32)
-    ceiling = cloud_water_ceiling(sim)
+    """Splat + render of fig5's last step at 1280x720, the scene's side view and sun, default settings, under the
+    physical sky (the default) and the uniform one in the same run; the sky's tables (built once per run) apart."""
     threads = numba.get_num_threads()
-
-    def splat():
-        return frame_density(sim, step, grid, threads, buffers, out=density, ceiling=ceiling)
-
-    splat()
-    splat_s, _ = best_of(repeat, splat)
-    sun, sky, ground = scene.render.lights()
-    camera = Camera.view(grid, "side", width=1280, height=720)
-    out = {"step": step, "cloud_particles": sim.mapper.count(step), "grid_shape_zyx": list(grid.shape),
-           "voxel_size_m": float(grid.voxel_size), "threads": threads, "splat_s": round(splat_s, 4)}
-    for label, settings in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves")),
-                            ("paper", None)):
-        shading = "paper" if settings is None else "physical"
-        settings = settings or RenderSettings()
-        render(density, grid, camera.with_size(64, 36), sun, sky, ground, shading, settings)
-        seconds, _ = best_of(repeat, lambda: render(density, grid, camera, sun, sky, ground, shading, settings))
+    scene, grid, frame_density = _fig5(threads)
+    frame_density()
+    splat_s, density = best_of(repeat, frame_density)
+    camera = scene.camera.camera(grid, 1280, 720)
+    started = time.perf_counter()
+    physical = SceneLights(scene.sky, scene.render)(camera)
+    lights_s = time.perf_counter() - started
+    uniform = SceneLights(replace(scene.sky, model="uniform"), scene.render)(camera)
+    out = {"step": scene.steps, "cloud_particles": frame_density.particles, "grid_shape_zyx": list(grid.shape),
+           "voxel_size_m": float(grid.voxel_size), "threads": threads, "load_average_1min": os.getloadavg()[0],
+           "splat_s": round(splat_s, 4), "sky_tables_once_per_run_s": round(lights_s, 4)}
+    for label, lights, shading, settings in (
+            ("path_physical_sky", physical, "physical", RenderSettings()),
+            ("path_uniform_sky", uniform, "physical", RenderSettings()),
+            ("octaves_physical_sky", physical, "physical", RenderSettings(ms_model="octaves")),
+            ("octaves_uniform_sky", uniform, "physical", RenderSettings(ms_model="octaves")),
+            ("paper_uniform_sky", uniform, "paper", RenderSettings())):
+        render(density, grid, camera.with_size(64, 36), *lights, shading, settings)
+        seconds, _ = best_of(repeat, lambda: render(density, grid, camera, *lights, shading, settings))
         out[f"render_{label}_s"] = round(seconds, 4)
-    out["splat_plus_render_s"] = round(splat_s + out["render_path_s"], 4)
+    out["splat_plus_render_s"] = round(splat_s + out["render_path_physical_sky_s"], 4)
+    out["splat_plus_render_uniform_sky_s"] = round(splat_s + out["render_path_uniform_sky_s"], 4)
+    out["after_load_average_1min"] = os.getloadavg()[0]
     return out
 
 

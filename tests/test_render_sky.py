@@ -44,9 +44,10 @@ def golden_cases() -> dict[str, tuple[tuple, dict]]:
 
 
 def test_the_uniform_model_keeps_the_frames_before_the_sky_table():
-    """``GOLDEN`` was rendered by the renderer before the [sky] table (commit ddfe712) on this project's 2-core
-    x86-64 machines: the uniform sky's code path must give the same bytes (fastmath kernels may round differently
-    on another CPU family; regenerate there with /work/scratch/skyint/make_golden.py's recipe)."""
+    """``GOLDEN`` holds ``golden_cases()`` rendered by the renderer before the [sky] table (commit ddfe712) on this
+    project's 2-core x86-64 machines (``np.savez_compressed`` of each case's ``render(*args, **kwargs)``): the
+    uniform sky's code path gives the same bytes. Fastmath kernels may round differently on another CPU family;
+    there, regenerate the file with that commit's renderer."""
     golden = np.load(GOLDEN)
     for name, (args, kwargs) in golden_cases().items():
         image = render(*args, **kwargs)
@@ -212,3 +213,97 @@ def test_a_conservative_cloud_in_a_uniform_sky_takes_the_skys_radiance():
     image = render(d, grid, camera, sun, view, None, settings=RenderSettings(albedo=1.0, ms_samples=256))
     core = image[14:26, 14:26].mean(axis=(0, 1))
     np.testing.assert_allclose(core, radiance, rtol=0.08)
+
+
+def test_physical_frames_do_not_depend_on_the_thread_count(atmosphere):
+    from cumuliform.render.sky import GroundTexture
+
+    d = blob()
+    grid = GridSpec((-560.0, -480.0, 700.0), 40.0, d.shape)
+    camera = Camera.view(grid, "side", 48, 32, density=d)
+    sun = Sun(direction=sun_direction(8.0, 20.0), colour=(1, 1, 1))  # in front: the disk and the silver lining
+    args = (d, grid, camera, sun, atmosphere.view(camera.position, sun.direction), Ground(texture=GroundTexture()))
+    one = render(*args, settings=RenderSettings(threads=1))
+    two = render(*args, settings=RenderSettings(threads=2))
+    assert one.tobytes() == two.tobytes()
+    assert np.isfinite(one).all() and (one >= 0).all()
+
+
+# --- the same sky in Mitsuba -------------------------------------------------------------------------------------
+
+
+def _mitsuba_variant() -> str:
+    """Mitsuba's variant, as tests/test_render_mitsuba.py: a missing Mitsuba fails unless skipped knowingly."""
+    import os
+
+    if os.environ.get("CUMULIFORM_SKIP_MITSUBA") == "1":
+        pytest.skip("CUMULIFORM_SKIP_MITSUBA=1")
+    import mitsuba  # noqa: F401
+    from cumuliform.render.mitsuba_reference import choose_variant
+
+    return choose_variant()
+
+
+def test_mitsuba_sees_the_same_sky_and_textured_ground(atmosphere):
+    """The environment map Mitsuba gets is the sky model's radiance per direction (its background within 1 %),
+    and its ground bitmap is the texture, placed and tiled as the builtin renderer does (sun only, so that the
+    sky's light on the ground, which Mitsuba takes from the camera's sky, does not enter)."""
+    from cumuliform.render.mitsuba_reference import render_mitsuba
+    from cumuliform.render.sky import GroundTexture
+
+    variant = _mitsuba_variant()
+    empty = np.zeros(EMPTY_GRID.shape, np.float32)
+    sun = Sun(direction=sun_direction(20.0, 200.0), colour=(1, 1, 1))
+    camera = Camera((100.0, -3000.0, 300.0), (100.0, 0.0, 400.0), (0, 0, 1), 60.0, 48, 32)
+    view = atmosphere.view(camera.position, sun.direction)
+    ours = render(empty, EMPTY_GRID, camera, sun, view, None, settings=RenderSettings(antialias=False))
+    theirs = render_mitsuba(empty, EMPTY_GRID, camera, sun, max_depth=2, spp=4, variant=variant, sky=view)
+    np.testing.assert_allclose(theirs.mean(axis=(0, 1)), ours.mean(axis=(0, 1)), rtol=0.01)
+    assert np.sqrt(np.mean((theirs - ours) ** 2)) < 0.02 * ours.mean()
+
+    texture = GroundTexture(scale=3000.0, contrast=0.9, size=32)  # texels of 94 m, pixels of 29 m
+    down = Camera((3000.0, 2000.0, 800.0), (3000.0, 2000.0, 0.0), (0, 1, 0), 60.0, 32, 32)
+    ground = Ground(texture=texture)
+    ours = render(empty, EMPTY_GRID, down, sun, Sky(strength=0.0), ground, settings=RenderSettings(antialias=False))
+    theirs = render_mitsuba(empty, EMPTY_GRID, down, sun, max_depth=2, spp=16, variant=variant, ground=ground)
+    np.testing.assert_allclose(theirs.mean(axis=(0, 1)), ours.mean(axis=(0, 1)), rtol=0.01)
+    assert np.corrcoef(theirs[..., 1].ravel(), ours[..., 1].ravel())[0, 1] > 0.97  # the same pattern in place
+
+
+def test_a_cloud_under_the_physical_sky_matches_mitsuba():
+    """A thick cloud lit by the sun through the atmosphere and by the whole sky (Mitsuba: the environment map and a
+    directional sun of the atmosphere's colour; ours: the march plus the path tracer's escaped paths), no haze,
+    volpath max_depth 256 without Russian roulette, 2 x 16 spp at 48 x 48 (about 35 s here). Measured at 2 x 32
+    spp: mean radiance ratio 0.986 (sun 15 degrees) and 0.992 (40 degrees), noise-corrected error 7-8 %."""
+    from cumuliform.render.mitsuba_reference import render_mitsuba
+    from cumuliform.render.sky import Atmosphere, SkySettings
+    from cumuliform.testing import ValidationScene, cloud_error
+
+    variant = _mitsuba_variant()
+    scene = ValidationScene(n=32, voxel_size=20.0)
+    camera = scene.camera("side", 48, 48)
+    sun = Sun(direction=sun_direction(15.0, 200.0), colour=(1, 1, 1))
+    view = Atmosphere(SkySettings(aerial_perspective=False, sun_disk=False)).view(camera.position, sun.direction)
+    halves = tuple(render_mitsuba(scene.density, scene.grid, camera, sun, RenderSettings(), max_depth=256, spp=16,
+                                  seed=seed, variant=variant, sky=view) for seed in (1, 2))
+    opacity = 1.0 - render(scene.density, scene.grid, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
+                           settings=RenderSettings(albedo=0.0, supersample=4, min_transmittance=0.0))[..., 0]
+    image = render(scene.density, scene.grid, camera, sun, view, None)
+    err = cloud_error(image, halves, opacity > 0.05)
+    print(f"\nphysical sky, Mitsuba {variant} 2 x 16 spp: " + ", ".join(f"{k} {v:.3f}" for k, v in err.items()))
+    assert abs(err["mean_ratio"] - 1.0) < 0.05
+    assert err["corrected"] < 0.15
+
+
+def test_a_view_for_another_sun_or_camera_is_refused_in_one_line(atmosphere):
+    camera = Camera((0.0, -3000.0, 300.0), (0.0, 0.0, 300.0), (0, 0, 1), 40.0, 16, 16)
+    sun = Sun(direction=sun_direction(30.0, 200.0))
+    view = atmosphere.view(camera.position, sun.direction)
+    empty = np.zeros(EMPTY_GRID.shape, np.float32)
+    with pytest.raises(ValueError, match="must be the physical sky's"):
+        render(empty, EMPTY_GRID, camera, Sun(direction=sun_direction(31.0, 200.0)), view, None)
+    high = Camera((0.0, -3000.0, 900.0), (0.0, 0.0, 900.0), (0, 0, 1), 40.0, 16, 16)
+    with pytest.raises(ValueError, match="built for a camera at"):
+        render(empty, EMPTY_GRID, high, sun, view, None)
+    with pytest.raises(ValueError, match="ground texture must be"):
+        Ground(texture="grass.png")
