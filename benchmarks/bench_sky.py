@@ -6,6 +6,13 @@ frame: the background for every pixel, the aerial perspective for every pixel (N
 per pixel inside one @njit kernel (what the ray-marcher pays), and the table-free march of every 16th pixel's ray.
 Reference in the same run: an @njit kernel that only normalises each pixel's direction and takes its asin and
 atan2 (the floor of any direction lookup). Run: python benchmarks/bench_sky.py [--threads N]
+
+``--pictures DIR`` instead renders the clouds under the sky for docs/rendering.md section 10 into
+``DIR/sky_clouds.png`` (each scene's last step, 640 x 360 panels, default render settings) and prints each
+panel's render time: fig7a from the side at sun elevations 40, 10 and 2 degrees (the preset's azimuth, the sun
+behind the camera), the same 40-degree frame under the uniform sky (the look before the [sky] table), fig7a
+toward a 6-degree sun, and fig1 from the ground at eye height (40 degrees). Each panel is exposed so that its
+brightest cloud is a bright grey (1 / the 99th percentile of luminance; printed in the panel).
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ import argparse
 import json
 import math
 import time
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -58,13 +66,69 @@ def _per_pixel(t_skyview: np.ndarray, t_ap: np.ndarray, geo: np.ndarray, directi
         out[q, 2] = tb * b + lb
 
 
+PANELS = (  # (scene, view, sun elevation, sun azimuth or None for the preset's, sky model, label)
+    ("fig7a", "side", 40.0, None, "physical", "fig7a, sun 40 deg"),
+    ("fig7a", "side", 10.0, None, "physical", "fig7a, sun 10 deg"),
+    ("fig7a", "side", 2.0, None, "physical", "fig7a, sun 2 deg"),
+    ("fig7a", "side", 40.0, None, "uniform", "fig7a, sun 40 deg, uniform sky (before)"),
+    ("fig7a", "side", 6.0, 15.0, "physical", "fig7a, toward a 6 deg sun"),
+    ("fig1", "ground", 40.0, None, "physical", "fig1 from the ground, sun 40 deg"),
+)
+
+
+def pictures(folder: Path, width: int = 640, height: int = 360) -> None:
+    """docs/images/sky_clouds.png: see the module docstring."""
+    from dataclasses import replace
+
+    from PIL import Image, ImageDraw
+
+    from cumuliform.frames import simulation_grid
+    from cumuliform.hybrid import HybridSimulation
+    from cumuliform.render import render, tonemap
+    from cumuliform.render.sky_params import SceneLights
+    from cumuliform.scene import load_scene
+    from cumuliform.volume import step_density
+
+    frames = {}
+    tiles = []
+    for name, view, elevation, azimuth, model, label in PANELS:
+        if name not in frames:
+            scene = load_scene(name)
+            sim = HybridSimulation.build(scene)
+            grid = simulation_grid(sim, [sim.steps], scene.render.max_voxels)
+            frames[name] = (scene, grid, step_density(sim.step(sim.steps), grid, ceiling=sim.max_cloud_water()).density)
+        scene, grid, density = frames[name]
+        camera = replace(scene.camera, view=view).camera(grid, width, height)
+        params = replace(scene.render, sun_elevation_deg=elevation,
+                         sun_azimuth_deg=scene.render.sun_azimuth_deg if azimuth is None else azimuth)
+        lights = SceneLights(replace(scene.sky, model=model), params)(camera)
+        started = time.perf_counter()
+        hdr = render(density, grid, camera, *lights, settings=params.settings())
+        seconds = time.perf_counter() - started
+        luminance = hdr @ np.array([0.2126, 0.7152, 0.0722])
+        exposure = 1.0 / max(float(np.percentile(luminance, 99)), 1e-9)
+        tile = Image.fromarray(tonemap(hdr, exposure))
+        ImageDraw.Draw(tile).text((6, 4), f"{label}; exposure {exposure:.1f}", fill=(255, 255, 255))
+        tiles.append(tile)
+        print(json.dumps({"panel": label, "render_s": round(seconds, 3), "exposure": round(exposure, 2)}))
+    sheet = Image.new("RGB", (3 * width, 2 * height))
+    for i, tile in enumerate(tiles):
+        sheet.paste(tile, ((i % 3) * width, (i // 3) * height))
+    folder.mkdir(parents=True, exist_ok=True)
+    sheet.save(folder / "sky_clouds.png", optimize=True)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--pictures", type=Path, default=None, help="render docs/rendering.md's cloud pictures here")
     args = parser.parse_args()
     if args.threads:
         numba.set_num_threads(args.threads)
+    if args.pictures is not None:
+        pictures(args.pictures)
+        return 0
     camera = np.array([0.0, -12_000.0, 1500.0])
     sun = sun_direction(20.0, 200.0)
     atm = Atmosphere(SkySettings())
