@@ -307,3 +307,19 @@ def test_a_view_for_another_sun_or_camera_is_refused_in_one_line(atmosphere):
         render(empty, EMPTY_GRID, high, sun, view, None)
     with pytest.raises(ValueError, match="ground texture must be"):
         Ground(texture="grass.png")
+
+
+def test_scene_lights_build_the_skys_tables_once_per_camera_altitude():
+    from cumuliform.render.params import RenderParams
+    from cumuliform.render.sky_params import SceneLights, SkyParams
+    from cumuliform.render.sky import SkyView
+
+    lights = SceneLights(SkyParams(), RenderParams(sun_elevation_deg=12.0))
+    camera = Camera((0.0, -5000.0, 1000.0), (0.0, 0.0, 1000.0))
+    sun, sky, ground = lights(camera)
+    assert isinstance(sky, SkyView) and np.array_equal(sun.irradiance, np.full(3, math.pi))
+    assert np.allclose(sky.sun_direction, sun.direction)
+    nearby = Camera((800.0, -5000.0, 1005.0), (0.0, 0.0, 1000.0))
+    assert lights(nearby)[1] is sky  # a level fly-by keeps the tables
+    higher = Camera((0.0, -5000.0, 3000.0), (0.0, 0.0, 1000.0))
+    assert lights(higher)[1] is not sky and np.allclose(lights(higher)[1].camera, higher.position)

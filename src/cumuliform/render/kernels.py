@@ -409,6 +409,13 @@ def below_radiance(tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, s
     return out
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _texel(tile, j0, j1, fy, i0, i1, fx, c):
+    """Channel ``c`` of an RGB tile (ny, nx, 3), bilinear between rows j0, j1 and columns i0, i1."""
+    return (1.0 - fy) * ((1.0 - fx) * tile[j0, i0, c] + fx * tile[j0, i1, c]) + fy * (
+        (1.0 - fx) * tile[j1, i0, c] + fx * tile[j1, i1, c])
+
+
 @njit(cache=True, fastmath=True)
 def tile_albedo(tile, scale, x, y):
     """RGB albedo of a ground tile ``tile`` (ny, nx, 3) repeated every ``scale`` metres, at ground point (x, y):
@@ -424,10 +431,8 @@ def tile_albedo(tile, scale, x, y):
     j0 = int(j0f) % ny
     i1 = (i0 + 1) % nx
     j1 = (j0 + 1) % ny
-    out_r = (1 - b) * ((1 - a) * tile[j0, i0, 0] + a * tile[j0, i1, 0]) + b * ((1 - a) * tile[j1, i0, 0] + a * tile[j1, i1, 0])
-    out_g = (1 - b) * ((1 - a) * tile[j0, i0, 1] + a * tile[j0, i1, 1]) + b * ((1 - a) * tile[j1, i0, 1] + a * tile[j1, i1, 1])
-    out_b = (1 - b) * ((1 - a) * tile[j0, i0, 2] + a * tile[j0, i1, 2]) + b * ((1 - a) * tile[j1, i0, 2] + a * tile[j1, i1, 2])
-    return out_r, out_g, out_b
+    return (_texel(tile, j0, j1, b, i0, i1, a, 0), _texel(tile, j0, j1, b, i0, i1, a, 1),
+            _texel(tile, j0, j1, b, i0, i1, a, 2))
 
 
 @njit(cache=True, fastmath=True, inline="always")

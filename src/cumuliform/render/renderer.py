@@ -46,9 +46,8 @@ import numba
 import numpy as np
 
 from cumuliform.grid import GridSpec
-from cumuliform.render import kernels, scatter
+from cumuliform.render import kernels, scatter, sky_kernels
 from cumuliform.render.camera import Camera
-from cumuliform.render import sky_kernels
 from cumuliform.render.lights import Ground, Sky, Sun
 from cumuliform.render.sky import SkyView
 from cumuliform.validation import as_int, as_real, as_seed
@@ -359,9 +358,11 @@ def render(
     origin, h = grid_frame(grid, d.shape)
     if not isinstance(camera, Camera):
         raise ValueError(f"camera must be a cumuliform.render.Camera, got {type(camera).__name__}")
-    for name, value, kind in (("sun", sun, Sun), ("sky", sky, (Sky, SkyView)), ("ground", ground, Ground)):
-        if value is not None and not isinstance(value, kind):
-            names = " or ".join(f"cumuliform.render.{k.__name__}" for k in (kind if isinstance(kind, tuple) else (kind,)))
+    for name, value, kinds, names in (
+            ("sun", sun, Sun, "cumuliform.render.Sun"),
+            ("sky", sky, (Sky, SkyView), "cumuliform.render.Sky or cumuliform.render.sky.SkyView"),
+            ("ground", ground, Ground, "cumuliform.render.Ground")):
+        if value is not None and not isinstance(value, kinds):
             raise ValueError(f"{name} must be a {names} or None, got {type(value).__name__}")
     if isinstance(sky, SkyView):
         if sun is not None and float(np.dot(sun.direction, sky.sun_direction)) < 1.0 - 1e-9:

@@ -202,7 +202,8 @@ def _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has
         if 0.0 <= ux <= nx and 0.0 <= uy <= ny:
             i0, i1, fx = _axis(ux - 0.5, nx)
             j0, j1, fy = _axis(uy - 0.5, ny)
-            return (_bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx), _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx),
+            return (_bilinear_plane(below, 0, j0, j1, fy, i0, i1, fx),
+                    _bilinear_plane(below, 1, j0, j1, fy, i0, i1, fx),
                     _bilinear_plane(below, 2, j0, j1, fy, i0, i1, fx))
         return ground_far[0], ground_far[1], ground_far[2]
     return SK.sky_rgb(skyview, geo, dx, dy, dz)
