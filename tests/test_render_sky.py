@@ -323,3 +323,16 @@ def test_scene_lights_build_the_skys_tables_once_per_camera_altitude():
     assert lights(nearby)[1] is sky  # a level fly-by keeps the tables
     higher = Camera((0.0, -5000.0, 3000.0), (0.0, 0.0, 1000.0))
     assert lights(higher)[1] is not sky and np.allclose(lights(higher)[1].camera, higher.position)
+
+
+def test_a_missing_or_unreadable_ground_picture_is_an_error_naming_the_file(tmp_path):
+    from cumuliform.render.sky_params import SkyParams
+
+    sky = SkyParams(ground_texture="image", ground_image="grass.png")
+    with pytest.raises(FileNotFoundError) as missing:
+        sky.ground(tmp_path)
+    assert missing.value.filename == str(tmp_path / "grass.png") and "[sky] ground_image" in str(missing.value)
+    (tmp_path / "grass.png").write_bytes(b"not a picture")
+    with pytest.raises(OSError) as unreadable:
+        sky.ground(tmp_path)
+    assert unreadable.value.filename == str(tmp_path / "grass.png") and "readable" in unreadable.value.strerror

@@ -6,6 +6,7 @@ a camera into the renderers' lights, building the physical sky's tables once per
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -108,7 +109,12 @@ class SkyParams(Declared, table="sky"):
             path = Path(str(self.ground_image)).expanduser()
             if not path.is_absolute() and folder is not None:
                 path = folder / path
-            texture = GroundTexture(scale=self.texture_scale_m, image=str(path))
+            if not path.is_file():  # an OSError naming the file: the command line's one-line error
+                raise FileNotFoundError(errno.ENOENT, "no such picture ([sky] ground_image)", str(path))
+            try:
+                texture = GroundTexture(scale=self.texture_scale_m, image=str(path))
+            except ValueError:
+                raise OSError(errno.EINVAL, "not a readable picture ([sky] ground_image)", str(path)) from None
         return Ground(albedo=self.ground_albedo, texture=texture)
 
 
