@@ -28,6 +28,7 @@ from cumuliform.grid import GridSpec
 from cumuliform.render import tonemap
 from cumuliform.render.camera import Camera
 from cumuliform.render.registry import RENDERERS
+from cumuliform.render.sky_params import SceneLights
 from cumuliform.scene import load_scene
 
 HERE = Path(__file__).parent
@@ -211,12 +212,13 @@ def test_the_addon_runs_a_scene_and_its_cloud_is_where_cumuliform_draws_it(tmp_p
 
     # the cloud's pixels: Blender's (its picture minus the same without the volume) against cumuliform's (its frame
     # minus its renderer's picture of an empty grid from the same camera)
-    params = load_scene(scene_file).render
+    loaded = load_scene(scene_file)
+    params = loaded.render
     g = scene["grid"]
     grid = GridSpec(tuple(g["origin"]), g["voxel_size"], tuple(g["shape_xyz"][::-1]))
     camera = Camera(view["position"], view["target"], view["up"], view["fov_deg"], view["width"], view["height"])
-    hdr = RENDERERS[params.renderer].render(np.zeros(grid.shape, np.float32), grid, camera, params.lights(), params,
-                                            2, 420)
+    hdr = RENDERERS[params.renderer].render(np.zeros(grid.shape, np.float32), grid, camera,
+                                            SceneLights.of_scene(loaded, params)(camera), params, 2, 420)
     ours = _cloud_mask(np.asarray(Image.open(run / "frames" / "frame_00420.png").convert("RGB")),
                        tonemap(hdr, params.exposure), 8)
     theirs = _cloud_mask(np.asarray(Image.open(tmp_path / "blender_cloud.png").convert("RGB")),

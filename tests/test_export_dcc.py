@@ -16,6 +16,8 @@ from cumuliform.export.particles import read_usd_points
 from cumuliform.export.registry import choose_outputs
 from cumuliform.grid import GridSpec
 from cumuliform.hybrid import HybridSimulation
+from cumuliform.render.lights import sun_direction
+from cumuliform.render.sky import Atmosphere
 from cumuliform.run import RunOptions, run_scene
 from cumuliform.scene import load_scene
 from cumuliform.volume import weighted_mean
@@ -205,9 +207,22 @@ def test_scene_file_describes_the_sequence_and_the_view(run, sim):
         np.testing.assert_allclose(view["target"], camera.target, rtol=1e-12)
         assert view["up"] == list(camera.up) and view["fov_deg"] == camera.fov_deg
         assert (view["width"], view["height"]) == (params.width, params.height)
-        sun = params.lights()[0]
-        np.testing.assert_allclose(frame["sun"]["direction"], sun.direction, rtol=1e-12)
-        assert frame["sun"]["strength"] == sun.strength
+        # the physical sky as plain lights: the sun reddened and dimmed by the air down to the cloud's middle, a
+        # uniform sky as bright as the sky's upper hemisphere there
+        sky_view = Atmosphere(sim.scene.sky.settings(params)).view(camera.position, sun_direction(
+            params.sun_elevation_deg, params.sun_azimuth_deg))
+        centre = sum(grid.bounds()) / 2
+        np.testing.assert_allclose(frame["sun"]["direction"], sky_view.sun_direction, rtol=1e-12)
+        irradiance = sky_view.sun_irradiance(centre)
+        np.testing.assert_allclose(np.multiply(frame["sun"]["colour"], frame["sun"]["strength"]), irradiance,
+                                   rtol=1e-5)
+        assert 0.5 * params.sun_strength < frame["sun"]["strength"] < params.sun_strength  # through the air
+        assert frame["sun"]["colour"][2] < frame["sun"]["colour"][0]  # blue scattered out more than red
+        if frame["frame"] == 1:  # the scene's one sky is the first frame's
+            upper = sky_view.skylight(centre[2]).upper
+            np.testing.assert_allclose(np.multiply(scene["sky"]["colour"], scene["sky"]["strength"]), upper,
+                                       rtol=1e-5)
+            assert scene["sky"]["colour"][2] > scene["sky"]["colour"][0]  # a blue sky
     assert scene["material"]["extinction_per_qc"] == params.settings().extinction_per_qc
 
 
@@ -260,7 +275,8 @@ def test_usd_stage_has_the_volume_sequence_points_sun_and_camera(run, sim):
     sun = UsdLux.DistantLight(stage.GetPrimAtPath("/Cloud/Sun"))
     shines = Gf.Matrix4d(UsdGeom.Xformable(sun).ComputeLocalToWorldTransform(0)).TransformDir(Gf.Vec3d(0, 0, -1))
     np.testing.assert_allclose(list(shines), -params.lights()[0].direction, atol=1e-12)  # light travels down to us
-    assert sun.GetIntensityAttr().Get() == pytest.approx(params.sun_strength)
+    described = json.loads((out / "exports" / "scene.json").read_text())["frames"][0]["sun"]
+    assert sun.GetIntensityAttr().Get() == pytest.approx(described["strength"])  # the sun that lit the cloud
 
     camera = UsdGeom.Camera(stage.GetPrimAtPath("/Cloud/Camera")).GetCamera(400)
     assert camera.GetFieldOfView(Gf.Camera.FOVVertical) == pytest.approx(40.0)

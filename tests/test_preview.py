@@ -39,7 +39,8 @@ def test_staged_simulation_is_hybrid_build_to_the_byte(session):
 
 @pytest.mark.parametrize("table, key, value, rebuilt", [
     ("render", "exposure", 3.0, {"tone map"}),
-    ("render", "sun_elevation_deg", 20.0, {"render", "tone map"}),
+    ("render", "sun_elevation_deg", 20.0, {"sky", "render", "tone map"}),
+    ("sky", "aerosol_optical_depth", 0.3, {"sky", "render", "tone map"}),
     ("camera", "view", "above", {"render", "tone map"}),
     ("wind", "shear_per_km", 3.0, {"vapour", "genealogy", "grid", "splat", "render", "tone map"}),
     ("mapping", "selection_ratio", [0.25, 0.6], {"genealogy"} | FRAME_STAGES),

@@ -78,14 +78,14 @@ def test_tune_scrub_paint_refuse_and_save_in_chromium(server, tmp_path):
         loaded = {"frame": picture(frame), "map": picture(paper_map), "counts": picture(counts)}
         assert loaded["frame"].std() > 5  # sky, ground and clouds, not a blank
 
-        # a slider: the sun, dragged by the mouse, re-renders the cached density and nothing else
+        # a slider: the sun, dragged by the mouse, rebuilds the sky and re-renders the cached density, nothing else
         slider = page.locator('.control[data-id="render.sun_elevation_deg"] input[type=range]')
         slider.scroll_into_view_if_needed()
         box = slider.bounding_box()
         page.mouse.click(box["x"] + 0.85 * box["width"], box["y"] + box["height"] / 2)
         answer = wait_for_picture(page, 2)
         assert answer["kind"] == "change" and not answer["refused"]
-        assert set(answer["rebuilt"]) == {"render", "tone map"}
+        assert set(answer["rebuilt"]) == {"sky", "render", "tone map"}
         elevation = float(page.locator('.control[data-id="render.sun_elevation_deg"] input.value').input_value())
         assert 55 < elevation < 70
         sunny = picture(frame)

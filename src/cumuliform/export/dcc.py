@@ -29,6 +29,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from cumuliform.export.base import Frame
+from cumuliform.render.sky import SkyView
 
 __all__ = ["SCENE_FILE", "SCENE_FORMAT", "SCENE_VERSION", "frame_metadata", "read_scene_file", "scene_description"]
 
@@ -48,6 +49,10 @@ def frame_metadata(frame: Frame) -> dict[str, Any]:
     """A frame's view as OpenVDB file metadata (plain numbers, strings and 3-vectors)."""
     cloud, camera, grid = frame.cloud, frame.camera, frame.grid
     sun, sky, ground = frame.lights
+    if isinstance(sky, SkyView):  # the physical sky as DCCs' plain lights: its sun and mean skylight at the cloud
+        lo, hi = grid.bounds()
+        centre = (lo + hi) / 2
+        sun, sky = sky.sun(centre), sky.uniform_sky(float(centre[2]))
     settings = frame.render.settings()
     meta: dict[str, Any] = {
         "scene": frame.scene_name, "step": int(cloud.step), "time_s": float(cloud.time_s), "dt_s": float(cloud.dt_s),

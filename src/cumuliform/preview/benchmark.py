@@ -37,6 +37,7 @@ def direct_frame_s(scene_name: str, size: int, repeat: int) -> dict[str, float]:
     from cumuliform.preview.session import PREVIEW_MAX_VOXELS, preview_size
     from cumuliform.render import tonemap
     from cumuliform.render.registry import RENDERERS
+    from cumuliform.render.sky_params import SceneLights
     from cumuliform.scene import load_scene
     from cumuliform.volume import step_density
 
@@ -46,6 +47,7 @@ def direct_frame_s(scene_name: str, size: int, repeat: int) -> dict[str, float]:
     params = dataclasses.replace(scene.render, width=width, height=height, renderer="builtin",
                                  max_voxels=min(scene.render.max_voxels, PREVIEW_MAX_VOXELS))
     grid = simulation_grid(sim, params.steps(sim.steps, sim.record.first_condensation_step), params.max_voxels)
+    lights = SceneLights.of_scene(scene, params)
     threads, t = numba.get_num_threads(), sim.steps
     best: dict[str, float] = {}
     for _ in range(repeat + 1):  # the first compiles or loads the kernels
@@ -58,7 +60,7 @@ def direct_frame_s(scene_name: str, size: int, repeat: int) -> dict[str, float]:
         times["splat"] = time.perf_counter() - started
         started = time.perf_counter()
         camera = sim.scene.camera.camera(grid, params.width, params.height, t)
-        hdr = RENDERERS["builtin"].render(density, grid, camera, params.lights(), params, threads, t)
+        hdr = RENDERERS["builtin"].render(density, grid, camera, lights(camera), params, threads, t)
         times["render"] = time.perf_counter() - started
         started = time.perf_counter()
         tonemap(hdr, params.exposure)

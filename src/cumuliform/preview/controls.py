@@ -82,6 +82,8 @@ CONTROLS: tuple[Control, ...] = (
     Control("render", "sun_elevation_deg"),
     Control("render", "sun_azimuth_deg", 0.0, 360.0),
     Control("render", "exposure", 0.1, 10.0, log=True),
+    Control("sky", "model"),
+    Control("sky", "aerosol_optical_depth", 0.0, 1.0),
     Control("camera", "view"),
     Control("render", "vapour"),
     Control("render", "shading"),

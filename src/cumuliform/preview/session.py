@@ -15,7 +15,8 @@ The stages, each cached with the inputs it was made from (``STAGES``, in order):
     genealogy     vapour, primitive, [mapping]     (and with it the counts-over-steps plot)
     grid          genealogy, the animation's steps, the voxel budget
     splat         grid, the step
-    render        splat, the [render] keys the picture depends on (view, sun, sky, shading, ...), preview size
+    sky           [sky], the sun and the other [render] keys of the picture (the sky model's tables)
+    render        splat, sky, [camera], the [render] keys the picture depends on (shading, ...), preview size
     tone map      render, exposure
 
 so a sun change re-renders the cached density, an exposure change only tone-maps again, a mapping change rebuilds
@@ -55,6 +56,7 @@ from cumuliform.outputs import MANIFEST_NAME
 from cumuliform.render import tonemap
 from cumuliform.render.params import RenderParams
 from cumuliform.render.registry import RENDERERS
+from cumuliform.render.sky_params import SceneLights
 from cumuliform.report import save_counts_plot
 from cumuliform.scene import Scene, SceneError, load_scene, parse_scene, preset_names, preset_path, preset_text
 from cumuliform.scene._toml import toml_key, toml_value
@@ -65,7 +67,7 @@ from cumuliform.volume import SplatWorkspace, sample_steps, step_density
 __all__ = ["PREVIEW_MAX_VOXELS", "PREVIEW_WIDTH", "STAGES", "PreviewSession", "SessionError", "new_workdir",
            "preview_size"]
 
-STAGES = ("density map", "primitive", "vapour", "genealogy", "grid", "splat", "render", "tone map")
+STAGES = ("density map", "primitive", "vapour", "genealogy", "grid", "splat", "sky", "render", "tone map")
 
 PREVIEW_WIDTH = 480
 """Widest side of the preview picture: fig7a's last step renders in about 0.2 s at 480 x 270 on 2 cores."""
@@ -284,7 +286,7 @@ class PreviewSession:
                 grid, workspace, out = stages.get(
                     "grid", (stages.version("genealogy"), tuple(sample_steps(steps)), params.max_voxels),
                     lambda: self._grid(sim, steps, params.max_voxels))
-                cached = (stages.version("grid"), hdr_inputs, self.scene.camera, params.exposure, step)
+                cached = (stages.version("grid"), hdr_inputs, self.scene.camera, self.scene.sky, params.exposure, step)
                 if cached in self._frames:
                     self._frames.move_to_end(cached)
                     return self._frames[cached], stages.take_rebuilt()
@@ -293,10 +295,13 @@ class PreviewSession:
                 density = stages.get("splat", (stages.version("grid"), step), lambda: step_density(
                     sim.step(step, self._buffers[1]), grid, numba.get_num_threads(), workspace, out,
                     ceiling=sim.max_cloud_water()).density)
-                camera = self.scene.camera
-                hdr = stages.get("render", (stages.version("splat"), hdr_inputs, camera), lambda: RENDERERS["builtin"].render(
-                    density, grid, camera.camera(grid, params.width, params.height, step), params.lights(), params,
-                    numba.get_num_threads(), step))
+                camera = self.scene.camera.camera(grid, params.width, params.height, step)
+                lights = stages.get("sky", (self.scene.sky, hdr_inputs), lambda: SceneLights.of_scene(
+                    self.scene, params))
+                hdr = stages.get(
+                    "render", (stages.version("splat"), stages.version("sky"), hdr_inputs, self.scene.camera),
+                    lambda: RENDERERS["builtin"].render(density, grid, camera, lights(camera), params,
+                                                        numba.get_num_threads(), step))
                 png = stages.get("tone map", (stages.version("render"), params.exposure),
                                  lambda: _png(tonemap(hdr, params.exposure)))
             self._frames[cached] = png
