@@ -70,6 +70,18 @@ def test_clouds_stand_on_the_condensation_level_and_deeper_levels_build_them(sim
         assert report["particles_below_ground"] == 0, report
 
 
+@pytest.mark.parametrize("name", ["fig7a", "fig9"])
+def test_cumulus_presets_are_fields_of_separate_clouds(simulations, name):
+    """Seen from above at the last step, a cumulus preset is many clouds with clear sky between them, their outlines
+    as ragged as real fields' (area-perimeter dimension about 1.35, Lovejoy 1982), not one merged mass (the species
+    at the paper's R0 = 1.5 made fig7a one cloud covering 1.3 times the map)."""
+    from cumuliform.report import field_shape
+
+    shape = field_shape(simulations[name], simulations[name].steps)
+    assert shape["clouds"] >= 10 and 0.05 < shape["cover"] < 0.5, shape
+    assert 1.2 < shape["fractal_dimension"] < 1.5, shape
+
+
 def test_a_sheared_wind_makes_clouds_lean_by_shear_times_rise_time(default_primitive_set):
     """Each particle of a copy drifts ahead of its base by shear x the time integral of its height above the base
     (a parcel rising steadily to h over a time T leans by shear h T / 2); bases drift with the wind at their height."""

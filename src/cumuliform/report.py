@@ -138,7 +138,7 @@ def field_shape(sim: HybridSimulation, t: int, voxel_m: float | None = None, max
     depth / width, the anvil ratio of the deepest (width in the top quarter of its depth over width at mid-depth)
     and the area-perimeter fractal dimension D of the outlines (P ~ A^(D/2); Lovejoy 1982 measured 1.35 for
     real cloud and rain areas from 1 to 10^6 km^2). The grid: ``voxel_m`` metres (default: the mapped particles'
-    spacing), within ``max_voxels``."""
+    spacing), coarser where ``max_voxels`` needs it."""
     from scipy import ndimage
 
     from cumuliform.grid import GridSpec
@@ -151,8 +151,8 @@ def field_shape(sim: HybridSimulation, t: int, voxel_m: float | None = None, max
         return result
     lo, hi = cloudy.min(axis=0), cloudy.max(axis=0)
     size = voxel_m or sim.mapped_particle_spacing()
-    grid = GridSpec.from_bounds(lo, hi, voxel_size=None if max(hi - lo) / size > 1e4 else size,
-                                max_voxels=max_voxels)
+    fitting = GridSpec.from_bounds(lo, hi, max_voxels=max_voxels).voxel_size  # the finest the budget allows
+    grid = GridSpec.from_bounds(lo, hi, voxel_size=max(size, fitting), max_voxels=max_voxels)
     density = step_density(cloud, grid).density
     mask3 = density > threshold_kg_kg
     footprint = mask3.any(axis=0)
