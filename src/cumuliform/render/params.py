@@ -59,8 +59,10 @@ class RenderParams(Declared, table="render"):
     exposure: float = key(2.0, "Exposure multiplier before the tone map (0 would make every frame black).",
                           low=0.0, high=1000.0, low_open=True)
     sun_elevation_deg: float = key(40.0, "Sun height above the horizon.", unit="degrees", low=-90.0, high=90.0)
-    sun_azimuth_deg: float = key(200.0, "Sun direction, clockwise from +y (north); 90 = +x, east.",
-                                 unit="degrees", low=-360.0, high=360.0)
+    sun_azimuth_deg: float = key(240.0, "Sun direction, clockwise from +y (north); 90 = +x, east. The default "
+                                        "lights the side view from the left and a little behind the camera, so "
+                                        "light and shade model the clouds (lit from behind the camera they look "
+                                        "flat).", unit="degrees", low=-360.0, high=360.0)
     sun_strength: float = key(math.pi, "Sun irradiance scale (pi: a white surface facing the sun has radiance "
                                        "about 1); with [sky] model = \"physical\", the sun above the atmosphere, "
                                        "which also lights the sky.", low=0.0, high=1000.0)
