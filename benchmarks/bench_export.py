@@ -17,7 +17,6 @@ import json
 import math
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numba
@@ -32,15 +31,7 @@ from cumuliform.hybrid import HybridSimulation
 from cumuliform.run import RunOptions, run_scene
 from cumuliform.scene import load_scene
 from cumuliform.volume import SplatWorkspace, splat, step_density, weighted_mean
-
-
-def best(work, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        started = time.perf_counter()
-        work()
-        times.append(time.perf_counter() - started)
-    return min(times)
+from timing import best
 
 
 def main() -> int:

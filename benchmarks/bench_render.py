@@ -38,6 +38,7 @@ from cumuliform.render import Camera, RenderSettings, Sky, Sun, render
 from cumuliform.render.camera import content_bounds
 from cumuliform.render.sky_params import SceneLights
 from cumuliform.grid import GridSpec
+from timing import best_of
 
 SUN_SIDE = (-0.5, -0.4, 0.75)
 """Toward the sun for the side and below views: from the camera's left, in front of the cloud, 49 degrees up."""
@@ -134,15 +135,6 @@ def cloud_mask(density: np.ndarray, grid: GridSpec, camera: Camera, threshold: f
     t = render(density, grid, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
                settings=RenderSettings(albedo=0.0, supersample=4, min_transmittance=0.0))
     return (1.0 - t[..., 0]) > threshold
-
-
-def best_of(repeat: int, work) -> tuple[float, object]:
-    times, result = [], None
-    for _ in range(repeat):
-        started = time.perf_counter()
-        result = work()
-        times.append(time.perf_counter() - started)
-    return min(times), result
 
 
 def accuracy(args, variant: str) -> list[dict]:

@@ -21,6 +21,7 @@ import argparse
 import json
 import math
 import time
+from functools import partial
 from pathlib import Path
 
 import numba
@@ -30,18 +31,12 @@ from numba import njit, prange
 from cumuliform.render import sky_kernels as K
 from cumuliform.render.lights import sun_direction
 from cumuliform.render.sky import Atmosphere, SkySettings
+from timing import best
+
+warm_best = partial(best, warm_up=True)
+"""Kernels compile on their first run: time the runs after it."""
 
 WIDTH, HEIGHT = 1280, 720
-
-
-def best(work, repeat: int) -> float:
-    work()
-    times = []
-    for _ in range(repeat):
-        started = time.perf_counter()
-        work()
-        times.append(time.perf_counter() - started)
-    return min(times)
 
 
 @njit(cache=True, parallel=True, fastmath=True)
@@ -148,19 +143,19 @@ def main() -> int:
     results = {
         "threads": numba.get_num_threads(),
         "pixels": WIDTH * HEIGHT,
-        "atmosphere_build_s": best(lambda: Atmosphere(SkySettings()), r),
-        "view_build_s": best(lambda: atm.view(camera, sun), r),
-        "skyview_table_s": best(lambda: K.skyview_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
+        "atmosphere_build_s": warm_best(lambda: Atmosphere(SkySettings()), r),
+        "view_build_s": warm_best(lambda: atm.view(camera, sun), r),
+        "skyview_table_s": warm_best(lambda: K.skyview_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
                                                         atm.ground_sky, atm.rgb_weights, 128, 96, 40), r),
-        "aerial_table_s": best(lambda: K.aerial_perspective_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
+        "aerial_table_s": warm_best(lambda: K.aerial_perspective_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
                                                                   atm.rgb_weights, 32, 64, 48, 2), r),
-        "skylight_table_s": best(lambda: K.skylight_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
+        "skylight_table_s": warm_best(lambda: K.skylight_table(t.geo, atm.atm, atm.coef, atm.tsun, atm.psi,
                                                           atm.ground_sky, atm.rgb_weights, 16, 12, 12, 32), r),
-        "background_numpy_api_s": best(lambda: view.radiance(d), r),
-        "aerial_numpy_api_s": best(lambda: view.aerial_perspective(d, dist), r),
-        "sky_and_aerial_per_pixel_njit_s": best(lambda: _per_pixel(t.skyview, t.ap, t.geo, d, dist, out), r),
-        "reference_direction_floor_njit_s": best(lambda: _reference(d), r),
-        "rays_march_every_16th_pixel_s": best(lambda: atm.rays(origins, d[sub], dist[sub], sun), 1),
+        "background_numpy_api_s": warm_best(lambda: view.radiance(d), r),
+        "aerial_numpy_api_s": warm_best(lambda: view.aerial_perspective(d, dist), r),
+        "sky_and_aerial_per_pixel_njit_s": warm_best(lambda: _per_pixel(t.skyview, t.ap, t.geo, d, dist, out), r),
+        "reference_direction_floor_njit_s": warm_best(lambda: _reference(d), r),
+        "rays_march_every_16th_pixel_s": warm_best(lambda: atm.rays(origins, d[sub], dist[sub], sun), 1),
     }
     results["per_pixel_over_reference"] = (results["sky_and_aerial_per_pixel_njit_s"]
                                            / results["reference_direction_floor_njit_s"])
