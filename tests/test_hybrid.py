@@ -156,7 +156,6 @@ def test_copies_with_a_lifetime_evaporate_from_the_edges_inward_then_go(default_
         run = slice(cloud.offsets[k[0]], cloud.offsets[k[0] + 1])
         return cloud.cloud_water[run].copy(), cloud.positions[run].copy()
 
-    before = cloud_of(np.floor(start))
     steps = np.arange(np.ceil(start), np.floor(end))
     cloudy_counts, widths, masses = [], [], []
     for t in steps:

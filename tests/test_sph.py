@@ -8,7 +8,7 @@ import pytest
 from cumuliform.primitive import sph
 from cumuliform.primitive.params import PrimitiveParams, Sounding
 from cumuliform.primitive.simulate import REST_DENSITY, PrimitiveSimulation, lattice_mass
-from cumuliform.primitive.thermo import DRY_LAPSE, pressure_at, saturation_mixing_ratio
+from cumuliform.primitive.thermo import DRY_LAPSE
 
 
 def test_kernel_integrates_to_one_and_gradient_is_its_derivative():

@@ -607,7 +607,6 @@ def skylight_table(geo: np.ndarray, atm: np.ndarray, coef: np.ndarray, tsun: np.
         irr = np.zeros(3)
         for a in range(2 * n_ring):
             cos_t = 1.0 - (a + 0.5) / n_ring
-            sin_t = math.sqrt(max(1.0 - cos_t * cos_t, 0.0))
             for b in range(n_az):
                 az = math.pi * (b + 0.5) / n_az
                 dx, dy, dz = _direction(math.asin(cos_t), az, geo[G_HX], geo[G_HY])

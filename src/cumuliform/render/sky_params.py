@@ -22,7 +22,7 @@ from cumuliform.render.sky import Atmosphere, GroundTexture, SkySettings, SkyVie
 
 __all__ = ["SkyParams", "SceneLights", "Lights"]
 
-Lights = tuple[Sun, "Sky | SkyView | None", "Ground | None"]
+Lights = tuple[Sun, Sky | SkyView | None, Ground | None]
 """(sun, sky, ground) as ``render`` takes them."""
 
 DEFAULT_AEROSOL_OPTICAL_DEPTH = 0.1

@@ -34,12 +34,10 @@ shares one cached primitive set.
 from cumuliform.scene.reading import (
     SceneError, list_presets, load_scene, parse_scene, preset_names, preset_path, preset_text,
 )
-from cumuliform.scene.schema import (
-    DEFAULT_RESOLUTION, MAP_KINDS, MAX_STEPS, PRIMITIVE_KEYS, TABLES, MapSpec, PaperReference, Scene,
-)
+from cumuliform.scene.schema import MAP_KINDS, TABLES, MapSpec, PaperReference, Scene
 from cumuliform.scene.writing import EXAMPLE_SCENE, reference_markdown, scene_to_toml
 
 __all__ = [
-    "MAP_KINDS", "MapSpec", "PaperReference", "Scene", "SceneError", "TABLES", "list_presets", "load_scene",
-    "parse_scene", "preset_names", "preset_path", "preset_text", "reference_markdown", "scene_to_toml",
+    "EXAMPLE_SCENE", "MAP_KINDS", "MapSpec", "PaperReference", "Scene", "SceneError", "TABLES", "list_presets",
+    "load_scene", "parse_scene", "preset_names", "preset_path", "preset_text", "reference_markdown", "scene_to_toml",
 ]
