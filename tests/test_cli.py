@@ -27,6 +27,23 @@ def test_primitive_command_writes_the_set_pictures_and_stats(tmp_path, empty_cac
     assert json.loads((out / "primitive_stats.json").read_text())["built_now"] is False
 
 
+def test_species_command_draws_every_species_from_its_cached_primitive(tmp_path, monkeypatch, default_primitive_set):
+    import cumuliform.cli as cli
+    from cumuliform.primitive.species import species_names, species_params
+
+    asked = []
+
+    def cached(params, progress=None):  # the real cache simulates each species on first use (minutes)
+        asked.append(params)
+        return default_primitive_set, tmp_path / "unused.cfprim", False
+
+    monkeypatch.setattr(cli, "cached_primitive", cached)
+    assert main(["species", "--out", str(tmp_path / "species.png"), "--quiet"]) == 0
+    assert asked == [species_params(name) for name in species_names()]
+    sheet = np.asarray(Image.open(tmp_path / "species.png").convert("RGB"), np.float64)
+    assert sheet.shape[1] > 2 * sheet.shape[0] and sheet.std() > 10  # panels side by side, not blank
+
+
 def test_bad_arguments_give_one_line_errors_and_status_2(tmp_path):
     for bad in (["--frames", "1"], ["--particles", "many"], ["--seed", "-3"]):
         run = subprocess.run([sys.executable, "-m", "cumuliform.cli", "primitive", "--out", str(tmp_path), *bad],

@@ -13,9 +13,9 @@ from tqdm import tqdm
 from cumuliform import __version__
 from cumuliform.atomic import atomic_output, save_json
 from cumuliform.primitive.cache import cached_primitive
-from cumuliform.primitive.preview import save_growth_plot, save_strip
+from cumuliform.primitive.preview import save_growth_plot, save_species_sheet, save_strip
 from cumuliform.primitive.primitive_set import growth_curves
-from cumuliform.primitive.species import describe_primitive, species_names, species_params
+from cumuliform.primitive.species import describe_primitive, species, species_names, species_params
 from cumuliform.scene import Scene, SceneError, list_presets, load_scene, preset_text
 
 
@@ -88,6 +88,27 @@ def _primitive_command(args: argparse.Namespace) -> None:
         how = "built" if built else "taken from the cache"
         print(f"primitive set ({primitive.n_particles:,} particles, {primitive.n_frames} frames) {how}: {target}")
         print(f"pictures: {strip}, {growth}")
+
+
+def _species_command(args: argparse.Namespace) -> None:
+    """Every species' cached primitive (simulated on first use), what it looks like and its measured shape, and
+    one picture of them all on one scale."""
+    primitives = {}
+    for name in species_names():
+        with tqdm(total=1, unit="frame", desc=name, disable=args.quiet, leave=False) as bar:
+            def progress(done: int, total: int, particles: int) -> None:
+                bar.total = total
+                bar.update(done - bar.n)
+
+            primitives[name] = cached_primitive(species_params(name), progress)[0]
+    sheet = save_species_sheet(primitives, Path(args.out))
+    if args.quiet:
+        return
+    for name, primitive in primitives.items():
+        shape = describe_primitive(primitive)["shape"]
+        print(f"{name:13s} {shape['depth_m'] / 1e3:5.1f} km deep, {shape['max_width_m'] / 1e3:5.1f} km wide  "
+              f"{species(name).looks}")
+    print(f"picture: {sheet}")
 
 
 def _presets_command(args: argparse.Namespace) -> None:
@@ -368,6 +389,15 @@ def build_parser() -> argparse.ArgumentParser:
     primitive.add_argument("--rebuild", action="store_true", help="simulate again even if a cached set exists")
     primitive.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     primitive.set_defaults(handler=_primitive_command)
+
+    species_parser = commands.add_parser(
+        "species", help="the cloud species a scene can name: their shapes and one picture of them all",
+        description="Show the cloud species ([mapping] species in a scene file): each one's depth, width and look, "
+                    "and a picture of their primitives' last frames side by side on one scale (simulated and "
+                    "cached on first use: a few minutes).")
+    species_parser.add_argument("--out", default="species.png", help="the picture to write (default: species.png)")
+    species_parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    species_parser.set_defaults(handler=_species_command)
 
     addon = commands.add_parser(
         "blender-addon", help="write the Blender add-on (a zip to install in Blender)",

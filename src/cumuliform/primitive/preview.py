@@ -120,3 +120,33 @@ def save_growth_plot(primitive: PrimitiveSet, path: str | os.PathLike[str]) -> P
     ax.set_title("growth of the cloud")
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def save_species_sheet(primitives: dict[str, PrimitiveSet], path: str | os.PathLike[str]) -> Path:
+    """The last frame of each species side by side on one kilometre scale, so their sizes compare at a glance
+    (a humilis is a pancake next to a cumulonimbus); returns the path."""
+    from matplotlib.figure import Figure
+
+    finals = {name: p.frame_positions(p.n_frames - 1) for name, p in primitives.items()}
+    top = max(float(np.nanmax(f[:, 2])) for f in finals.values()) * 1.05
+    halves = {name: max(float(np.nanmax(np.abs(f[:, 0]))) * 1.1, 0.15 * top) for name, f in finals.items()}
+    widths = [2 * halves[name] for name in primitives]
+    fig = Figure(figsize=(13.2, 4.2))
+    grid = fig.add_gridspec(1, len(primitives), width_ratios=widths)
+    for k, (name, primitive) in enumerate(primitives.items()):
+        extent = (-halves[name], halves[name], 0.0, top)
+        pixels = (240, max(24, round(240 * widths[k] / top)))
+        spacing = float(primitive.params.get("spacing_m", 50.0))
+        ax = fig.add_subplot(grid[0, k])
+        ax.imshow(side_view(primitive, primitive.n_frames - 1, extent, pixels, spacing),
+                  extent=tuple(v / 1e3 for v in extent), aspect="equal", interpolation="bilinear")
+        ax.set_title(f"{name}\n{primitive.n_particles:,} particles", fontsize=9)
+        ax.set_xlabel("x (km)", fontsize=8)
+        if k == 0:
+            ax.set_ylabel("height (km)", fontsize=8)
+        else:
+            ax.set_yticklabels([])
+        ax.tick_params(labelsize=7)
+    fig.suptitle("cloud species: the last frame of each primitive set, side view, one scale", fontsize=10)
+    fig.subplots_adjust(top=0.83)
+    return save_figure(fig, path, dpi=110)
