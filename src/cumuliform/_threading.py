@@ -4,7 +4,7 @@ Left to itself, Numba takes TBB wherever a ``libtbb12`` is installed (Debian's `
 packages bring one). Kernels launched from threads other than the main one (Dask worker threads, the preview's
 server) then leave TBB spinning in ``tbb::finalize`` at interpreter exit, for minutes (Numba issue 10556).
 cumuliform takes the ``workqueue`` layer instead: it ships with every Numba wheel, needs no system library, exits
-at once, and ran the splat and the renderer as fast as ``omp`` here (benchmarks/bench_threading.py). It does not
+at once, and ran fig5's splat and render within 5-8 % of ``omp`` here (benchmarks/RESULTS.md). It does not
 allow two threads to run parallel kernels at the same moment, so every caller that may run on several threads
 takes ``KERNEL_LOCK`` first. A user who sets ``NUMBA_THREADING_LAYER`` keeps their choice.
 """
