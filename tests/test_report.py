@@ -29,6 +29,8 @@ def test_the_report_shows_table_1_and_every_figure_loads(tmp_path, cached_defaul
             assert "Figure 2" in text and "Figure 3" in text and "Figure 9" in text and "Lapse rates" in text
         finally:
             browser.close()
+    table = (out / "table1.md").read_text().splitlines()
+    assert len(table) == 4 and table[2].startswith("| fig6 | 6 |") and "| 492,646 |" in table[2]
     # a second report reuses every frame of the first
     before = sorted(p.stat().st_mtime_ns for p in (out / "runs").rglob("frame_*.png"))
     assert main(["report", "--out", str(out), "--presets", "fig6,fig9", "--resolution", "96x54", "--quiet"]) == 0

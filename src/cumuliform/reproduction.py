@@ -1,5 +1,7 @@
 """``cumuliform report``: the paper's results and ours side by side, in one self-contained HTML page.
 
+Beside it, ``table1.md`` holds the page's Table 1 in Markdown, for a README or a pull request to quote unchanged.
+
 Every number on the page is computed while the page is made (runs of the presets, their statistics, measurements
 of the physics); only the paper's own values (Table 1, the frames its figures show) come from the presets'
 ``[paper]`` tables. The presets run through the normal ``run_scene`` (cached primitives, resumable frames), each
@@ -41,7 +43,8 @@ FIGURE_OF = {1: "Figure 1", 5: "Figure 5", 6: "Figure 6", 7: "Figure 7", 8: "Fig
 
 def build_report(out: str | Path, presets: Sequence[str] | None = None, width: int = 480, height: int = 270,
                  progress: Progress | None = None) -> Path:
-    """Run the presets (all by default) at the paper's steps and write ``OUT/report.html``; returns its path."""
+    """Run the presets (all by default) at the paper's steps and write ``OUT/report.html`` and ``OUT/table1.md``;
+    returns the page's path."""
     out = Path(out)
     scenes = [s for s in list_presets() if presets is None or s.name in presets]
     if not scenes:
@@ -61,6 +64,8 @@ def build_report(out: str | Path, presets: Sequence[str] | None = None, width: i
     target = out / "report.html"
     with atomic_output(target) as f:
         f.write(page.encode("utf-8"))
+    with atomic_output(out / "table1.md") as f:
+        f.write(_table1_markdown(rows).encode("utf-8"))
     return target
 
 
@@ -167,6 +172,17 @@ def _img(data: bytes | Path, alt: str, width: int | None = None) -> str:
 
 def _n(value: float | None, digits: int = 0) -> str:
     return "-" if value is None else f"{value:,.{digits}f}"
+
+
+def _table1_markdown(rows: list[dict]) -> str:
+    lines = ["| preset | paper figure | species | steps | cloud particles: paper | ours | ours / paper "
+             "| time: paper (Pentium 4, s) | ours (this machine, s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ratio = r["particles"] / r["paper_particles"] if r["paper_particles"] else None
+        lines.append(f"| {r['preset']} | {r['figure'] or '-'} | {', '.join(r['species'])} | {r['steps']} "
+                     f"| {_n(r['paper_particles'])} | {_n(r['particles'])} | {_n(ratio, 3)} "
+                     f"| {_n(r['paper_time_s'], 1)} | {_n(r['time_s'], 2)} |")
+    return "\n".join(lines) + "\n"
 
 
 def _page(rows: list[dict], figures: list[dict], bases: list[dict], spectra: list[dict], primitive: dict,
