@@ -20,7 +20,6 @@ import tracemalloc
 
 import numpy as np
 
-from cumuliform import default_primitive
 from cumuliform.hybrid import HybridSimulation
 from cumuliform.scene import load_scene
 
@@ -53,20 +52,22 @@ def main() -> int:
         a = scene.atmosphere
         scene = dataclasses.replace(scene, atmosphere=dataclasses.replace(
             a, Wp_min=a.Wp_min * args.scale, Wp_max=a.Wp_max * args.scale))
-    primitive = default_primitive()
     tracemalloc.start()
-    sim = HybridSimulation.build(scene, primitive=primitive)
+    sim = HybridSimulation.build(scene)
     fixed_traced, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
     counts = sim.genealogy.cloud_counts.sum(axis=1)
     largest = int(counts.max())
     sim.step(sim.steps)  # load the compiled kernel before timing
-    tracemalloc.reset_peak()
+    buffers = sim.step_buffers()
+    # timed untraced: tracemalloc hooks every allocation, and the per-step Python (small per-copy arrays) ran
+    # 1.3-1.7x slower under it than without (the copy reference was always timed untraced)
+    times = [evaluate_all(sim, buffers)[0] for _ in range(args.repeat)]
+    del buffers
+    tracemalloc.start()  # the memory of evaluating: the reused buffers and whatever a step allocates
     before_eval, _ = tracemalloc.get_traced_memory()
     buffers = sim.step_buffers()
-    times = []
-    for _ in range(args.repeat):
-        wall, total = evaluate_all(sim, buffers)
-        times.append(wall)
+    traced_s, total = evaluate_all(sim, buffers)
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     per_particle = (peak - before_eval) / largest
@@ -84,13 +85,14 @@ def main() -> int:
         "bytes_written": total * 12,
         "evaluate_all_steps_s": round(best, 3),
         "evaluate_all_steps_s_runs": [round(t, 3) for t in times],
+        "evaluate_all_steps_under_tracemalloc_s": round(traced_s, 3),
         "numpy_copy_same_bytes_s": round(reference, 3),
         "ratio_to_copy": round(best / reference, 2),
         "forward_pass_s": {k: round(v, 4) for k, v in sim.timings_s.items()},
         "evaluation_peak_bytes": peak - before_eval,
         "bytes_per_particle_of_largest_step": round(per_particle, 2),
         "fixed_overhead_traced_bytes": fixed_traced,
-        "fixed_overhead_primitive_file_bytes": int(primitive.positions.nbytes),
+        "fixed_overhead_primitive_file_bytes": int(sum(p.positions.nbytes for p in sim.primitives)),
         "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
         "goals": {"at_most_2x_copy": best <= 2 * reference, "under_5_s": best < 5.0,
                   "at_most_16_bytes_per_particle": per_particle <= 16.0},
