@@ -199,3 +199,29 @@ def test_preview_command_errors_are_one_line(cached_default_primitive, capsys):
         assert main(["preview", TINY, "--no-browser", "--port", str(port)]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith(f"cumuliform: error: --host 127.0.0.1 --port {port}: cannot listen there (")
+
+
+def test_the_preview_trades_noise_for_speed_but_keeps_the_frames_light(cached_default_primitive):
+    """PREVIEW_SETTINGS (fewer paths, longer steps, no adaptive anti-aliasing) against a frame's defaults on the
+    same grid, camera and lights: the clouds' mean radiance within 3 %, the pixels within 12 % RMSE (measured:
+    0.994 and 5.7 %)."""
+    from cumuliform.frames import simulation_grid
+    from cumuliform.preview.session import preview_params, render_preview
+    from cumuliform.render import render
+    from cumuliform.render.sky_params import SceneLights
+    from cumuliform.volume import step_density
+
+    scene = load_scene(TINY)
+    sim = HybridSimulation.build(scene)
+    params = preview_params(scene.render, 160)
+    grid = simulation_grid(sim, params.steps(sim.steps, sim.record.first_condensation_step), params.max_voxels)
+    density = step_density(sim.step(sim.steps), grid, 1, ceiling=sim.max_cloud_water()).density
+    camera = scene.camera.camera(grid, params.width, params.height, sim.steps)
+    lights = SceneLights.of_scene(scene, params)(camera)
+    quick = render_preview(density, grid, camera, lights, params).sum(axis=2)
+    full = render(density, grid, camera, *lights, params.shading, params.settings()).sum(axis=2)
+    background = render(np.zeros_like(density), grid, camera, *lights, params.shading, params.settings()).sum(axis=2)
+    cloud = np.abs(full - background) > 0.05 * full.max()
+    assert cloud.sum() > 200
+    assert abs(quick[cloud].mean() / full[cloud].mean() - 1.0) < 0.03
+    assert np.sqrt(np.mean((quick[cloud] - full[cloud]) ** 2)) / full[cloud].mean() < 0.12

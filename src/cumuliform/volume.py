@@ -319,10 +319,7 @@ def animation_grid(steps: Iterable[CloudStep], finest_voxel_m: float, fallback: 
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for step in steps:
-        cloudy = step.positions[step.weights > 0]
-        if len(cloudy):
-            lo = np.minimum(lo, cloudy.min(axis=0))
-            hi = np.maximum(hi, cloudy.max(axis=0))
+        _grow_to_cloudy(step.positions, step.weights, lo, hi)
     if not np.isfinite(lo).all():
         lo, hi = (np.array(corner, np.float64) for corner in fallback)
     lo[2] = min(lo[2], 0.0)
@@ -333,6 +330,18 @@ def animation_grid(steps: Iterable[CloudStep], finest_voxel_m: float, fallback: 
         grid = GridSpec.from_bounds(lo, hi, voxel_size=finest_voxel_m, max_voxels=max_voxels,
                                     margin_voxels=margin_voxels)
     return grid
+
+
+@njit(cache=True)
+def _grow_to_cloudy(positions, weights, lo, hi):
+    """Widen the box (lo, hi) to the particles of weight > 0, in one pass without a masked copy (the preview
+    finds the box again after every mapping change)."""
+    for i in range(weights.shape[0]):
+        if weights[i] > 0:
+            for axis in range(3):
+                v = positions[i, axis]
+                lo[axis] = min(lo[axis], v)
+                hi[axis] = max(hi[axis], v)
 
 
 def splat_bytes(voxels: int, threads: int) -> int:

@@ -28,24 +28,20 @@ CHROMIUM_ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-backg
 
 def direct_frame_s(scene_name: str, size: int, repeat: int) -> dict[str, float]:
     """Best seconds of one preview frame of the last step computed directly, by stage."""
-    import dataclasses
 
     import numba
 
     from cumuliform.frames import simulation_grid
     from cumuliform.hybrid import HybridSimulation
-    from cumuliform.preview.session import PREVIEW_MAX_VOXELS, preview_size
+    from cumuliform.preview.session import preview_params, render_preview
     from cumuliform.render import tonemap
-    from cumuliform.render.registry import RENDERERS
     from cumuliform.render.sky_params import SceneLights
     from cumuliform.scene import load_scene
     from cumuliform.volume import step_density
 
     scene = load_scene(scene_name)
     sim = HybridSimulation.build(scene)
-    width, height = preview_size(scene.render.width, scene.render.height, size)
-    params = dataclasses.replace(scene.render, width=width, height=height, renderer="builtin",
-                                 max_voxels=min(scene.render.max_voxels, PREVIEW_MAX_VOXELS))
+    params = preview_params(scene.render, size)
     grid = simulation_grid(sim, params.steps(sim.steps, sim.record.first_condensation_step), params.max_voxels)
     lights = SceneLights.of_scene(scene, params)
     threads, t = numba.get_num_threads(), sim.steps
@@ -60,7 +56,7 @@ def direct_frame_s(scene_name: str, size: int, repeat: int) -> dict[str, float]:
         times["splat"] = time.perf_counter() - started
         started = time.perf_counter()
         camera = sim.scene.camera.camera(grid, params.width, params.height, t)
-        hdr = RENDERERS["builtin"].render(density, grid, camera, lights(camera), params, threads, t)
+        hdr = render_preview(density, grid, camera, lights(camera), params)
         times["render"] = time.perf_counter() - started
         started = time.perf_counter()
         tonemap(hdr, params.exposure)

@@ -50,13 +50,14 @@ from cumuliform.atomic import atomic_output
 from cumuliform.cloudstep import StepBuffers
 from cumuliform.declare import keys_of
 from cumuliform.frames import simulation_grid
+from cumuliform.grid import GridSpec
 from cumuliform.hybrid import HybridSimulation, load_primitives, map_copies, raise_vapour
 from cumuliform.mapping import CloudMapper
 from cumuliform.outputs import MANIFEST_NAME
-from cumuliform.render import tonemap
+from cumuliform.render import render, tonemap
 from cumuliform.render.params import RenderParams
-from cumuliform.render.registry import RENDERERS
-from cumuliform.render.sky_params import SceneLights
+from cumuliform.render.camera import Camera
+from cumuliform.render.sky_params import Lights, SceneLights
 from cumuliform.report import save_counts_plot
 from cumuliform.scene import Scene, SceneError, load_scene, parse_scene, preset_names, preset_path, preset_text
 from cumuliform.scene._toml import toml_key, toml_value
@@ -64,16 +65,25 @@ from cumuliform.scene.schema import table_items
 from cumuliform.scene.writing import scene_to_toml
 from cumuliform.volume import SplatWorkspace, sample_steps, step_density
 
-__all__ = ["PREVIEW_MAX_VOXELS", "PREVIEW_WIDTH", "STAGES", "PreviewSession", "SessionError", "new_workdir",
-           "preview_size"]
+__all__ = ["PREVIEW_MAX_VOXELS", "PREVIEW_SETTINGS", "PREVIEW_WIDTH", "STAGES", "PreviewSession", "SessionError",
+           "new_workdir", "preview_params", "preview_size", "render_preview"]
 
 STAGES = ("density map", "primitive", "vapour", "genealogy", "grid", "splat", "sky", "render", "tone map")
 
 PREVIEW_WIDTH = 480
-"""Widest side of the preview picture: fig7a's last step renders in about 0.2 s at 480 x 270 on 2 cores."""
+"""Widest side of the preview picture."""
 
-PREVIEW_MAX_VOXELS = 8_000_000
-"""The preview's voxel budget: the scene's own, up to the [render] default (a splat of 0.1 s)."""
+PREVIEW_MAX_VOXELS = 2_000_000
+"""The preview's voxel budget: the scene's own, up to this. The renderer's costs per voxel (the sun's optical
+depths, the march's steps) dominate a small picture: fig7a's animation grid (5.6 million voxels of 35 m)
+rendered its last step in 0.84 s at 480 x 270, the same grid coarsened to 2 million voxels (50 m) in 0.70 s."""
+
+PREVIEW_SETTINGS = {"ms_paths": 50_000, "step_voxels": 1.0, "antialias": False}
+"""What the preview trades for speed, against a frame's defaults (docs/preview.md): 50,000 multiple-scattering
+paths instead of 200,000 (a frame's time budget, about a second on thick clouds whatever the picture's size;
+fig7a's last step at 480 x 270 keeps its mean radiance, ratio 1.000, with 8.7 % relative RMSE of noise against
+the full budget), camera-ray steps of a voxel instead of half (0.2 % RMSE) and no adaptive anti-aliasing (5-7 %
+at the clouds' edges). fig7a's last step: 0.70 s with the defaults, 0.43 s with the paths cut, 0.31 s with all."""
 
 FRAME_CACHE = 96
 """Rendered preview frames kept (PNG, about 100 kB each), so scrubbing back over a frame shows it at once."""
@@ -85,6 +95,20 @@ an animation has, the grid)."""
 
 class SessionError(ValueError):
     """A request the preview refuses (a step outside the scene, a map of the wrong size, a file that exists)."""
+
+
+def preview_params(scene_render: RenderParams, longest: int = PREVIEW_WIDTH) -> RenderParams:
+    """A scene's [render] at the preview's size, with the builtin renderer and the preview's voxel budget."""
+    width, height = preview_size(scene_render.width, scene_render.height, longest)
+    return dataclasses.replace(scene_render, width=width, height=height, renderer="builtin",
+                               max_voxels=min(scene_render.max_voxels, PREVIEW_MAX_VOXELS))
+
+
+def render_preview(density: np.ndarray, grid: GridSpec, camera: Camera, lights: Lights,
+                   params: RenderParams) -> np.ndarray:
+    """The preview's linear picture: the builtin renderer with ``PREVIEW_SETTINGS``."""
+    settings = dataclasses.replace(params.settings(numba.get_num_threads()), **PREVIEW_SETTINGS)
+    return render(density, grid, camera, *lights, params.shading, settings)
 
 
 def preview_size(width: int, height: int, longest: int = PREVIEW_WIDTH) -> tuple[int, int]:
@@ -261,13 +285,6 @@ class PreviewSession:
 
     # --- what the page shows ---
 
-    def preview_params(self) -> RenderParams:
-        """The scene's [render] at the preview's size, with the builtin renderer and the preview's voxel budget."""
-        render = self.scene.render
-        width, height = preview_size(render.width, render.height, self.preview_width)
-        return dataclasses.replace(render, width=width, height=height, renderer="builtin",
-                                   max_voxels=min(render.max_voxels, PREVIEW_MAX_VOXELS))
-
     def animation_steps(self) -> list[int]:
         """The steps `cumuliform run` renders for the scene on screen."""
         return self.scene.render.steps(self.sim.steps, self.sim.record.first_condensation_step)
@@ -278,7 +295,7 @@ class PreviewSession:
             sim = self.sim
             if not (isinstance(step, int) and 0 <= step <= sim.steps):
                 raise SessionError(f"step {step!r}: expected a step of the scene, 0 to {sim.steps}")
-            params = self.preview_params()
+            params = preview_params(self.scene.render, self.preview_width)
             steps = params.steps(sim.steps, sim.record.first_condensation_step)
             stages = self._stages
             hdr_inputs = dataclasses.replace(params, **{k: keys_of(RenderParams)[k].default for k in HDR_FREE_KEYS})
@@ -300,8 +317,7 @@ class PreviewSession:
                     self.scene, params))
                 hdr = stages.get(
                     "render", (stages.version("splat"), stages.version("sky"), hdr_inputs, self.scene.camera),
-                    lambda: RENDERERS["builtin"].render(density, grid, camera, lights(camera), params,
-                                                        numba.get_num_threads(), step))
+                    lambda: render_preview(density, grid, camera, lights(camera), params))
                 png = stages.get("tone map", (stages.version("render"), params.exposure),
                                  lambda: _png(tonemap(hdr, params.exposure)))
             self._frames[cached] = png
