@@ -43,7 +43,7 @@ from cumuliform.render import sky_kernels as SK
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "sun_depth_at",
+    "render_kernel", "box_interval", "brick_exit", "sun_depth_at",
 ]
 
 BRICK = 8
@@ -96,6 +96,26 @@ def _slab(o, d, lo, hi, t0, t1):
     if o < lo or o > hi:
         return 1.0, -1.0
     return t0, t1
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def brick_exit(t, t_limit, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h):
+    """Where a ray at t (voxel coordinates ux, uy, uz, in brick bx, by, bz of a mz x my x mx brick grid) leaves
+    its brick, at most ``t_limit``: the empty-space skip of the march and the path tracer's majorant step."""
+    t_exit = t_limit
+    if dx > 0.0 and bx < mx - 1:
+        t_exit = min(t_exit, t + ((bx + 1) * brick - ux) * h / dx)
+    elif dx < 0.0 and bx > 0:
+        t_exit = min(t_exit, t + (bx * brick - ux) * h / dx)
+    if dy > 0.0 and by < my - 1:
+        t_exit = min(t_exit, t + ((by + 1) * brick - uy) * h / dy)
+    elif dy < 0.0 and by > 0:
+        t_exit = min(t_exit, t + (by * brick - uy) * h / dy)
+    if dz > 0.0 and bz < mz - 1:
+        t_exit = min(t_exit, t + ((bz + 1) * brick - uz) * h / dz)
+    elif dz < 0.0 and bz > 0:
+        t_exit = min(t_exit, t + (bz * brick - uz) * h / dz)
+    return t_exit
 
 
 @njit(cache=True, fastmath=True)
@@ -561,20 +581,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             by = min(max(int(math.floor(uy / brick)), 0), my - 1)
             bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
             if occ[bz, by, bx] == 0:
-                t_next = t_b
-                if dx > 0.0 and bx < mx - 1:
-                    t_next = min(t_next, t_lo + ((bx + 1) * brick - ux) * h / dx)
-                elif dx < 0.0 and bx > 0:
-                    t_next = min(t_next, t_lo + (bx * brick - ux) * h / dx)
-                if dy > 0.0 and by < my - 1:
-                    t_next = min(t_next, t_lo + ((by + 1) * brick - uy) * h / dy)
-                elif dy < 0.0 and by > 0:
-                    t_next = min(t_next, t_lo + (by * brick - uy) * h / dy)
-                if dz > 0.0 and bz < mz - 1:
-                    t_next = min(t_next, t_lo + ((bz + 1) * brick - uz) * h / dz)
-                elif dz < 0.0 and bz > 0:
-                    t_next = min(t_next, t_lo + (bz * brick - uz) * h / dz)
-                t_next += 1e-6 * h
+                t_next = brick_exit(t_lo, t_b, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-6 * h
                 if t_next >= t_b:
                     break
                 t_lo = t_next

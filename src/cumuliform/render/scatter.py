@@ -40,7 +40,8 @@ import numpy as np
 from numba import njit, prange
 
 from cumuliform.render import sky_kernels as SK
-from cumuliform.render.kernels import _axis, _bilinear_plane, _hg, _trilinear, box_interval, sun_depth_at
+from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit,
+                                       sun_depth_at)
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
 
@@ -156,20 +157,7 @@ def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scal
         bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
         by = min(max(int(math.floor(uy / brick)), 0), my - 1)
         bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
-        t_exit = t_end
-        if dx > 0.0 and bx < mx - 1:
-            t_exit = min(t_exit, t + ((bx + 1) * brick - ux) * h / dx)
-        elif dx < 0.0 and bx > 0:
-            t_exit = min(t_exit, t + (bx * brick - ux) * h / dx)
-        if dy > 0.0 and by < my - 1:
-            t_exit = min(t_exit, t + ((by + 1) * brick - uy) * h / dy)
-        elif dy < 0.0 and by > 0:
-            t_exit = min(t_exit, t + (by * brick - uy) * h / dy)
-        if dz > 0.0 and bz < mz - 1:
-            t_exit = min(t_exit, t + ((bz + 1) * brick - uz) * h / dz)
-        elif dz < 0.0 and bz > 0:
-            t_exit = min(t_exit, t + (bz * brick - uz) * h / dz)
-        t_exit += 1e-7 * h
+        t_exit = brick_exit(t, t_end, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-7 * h
         m = maj[bz, by, bx] * maj_scale
         if m <= 0.0:
             t = t_exit
