@@ -73,6 +73,14 @@ def test_presets_command_lists_every_preset_and_prints_one(capsys):
     assert main(["presets", "fig66"]) == 2
 
 
+def test_report_refuses_an_unknown_preset_before_running_any(tmp_path, capsys):
+    out = tmp_path / "report"
+    assert main(["report", "--out", str(out), "--presets", "fig6,fig66", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'fig6,fig66'" in err and "fig7a" in err
+    assert not (out / "runs").exists()
+
+
 def test_simulate_command_writes_stats_and_pictures(tmp_path, cached_default_primitive):
     out = tmp_path / "sim"
     assert main(["simulate", "fig6", "--out", str(out), "--quiet"]) == 0

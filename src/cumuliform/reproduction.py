@@ -46,9 +46,12 @@ def build_report(out: str | Path, presets: Sequence[str] | None = None, width: i
     """Run the presets (all by default) at the paper's steps and write ``OUT/report.html`` and ``OUT/table1.md``;
     returns the page's path."""
     out = Path(out)
-    scenes = [s for s in list_presets() if presets is None or s.name in presets]
-    if not scenes:
-        raise ValueError(f"no preset among {list(presets or [])}")
+    known = list_presets()
+    unknown = sorted(set(presets or []) - {s.name for s in known})
+    if unknown or (presets is not None and not presets):
+        raise ValueError(f"--presets {','.join(presets or [])!r}: expected names among "
+                         f"{', '.join(s.name for s in known)}")
+    scenes = [s for s in known if presets is None or s.name in presets]
     rows, figures, bases, spectra = [], [], [], []
     for index, scene in enumerate(scenes):
         if progress is not None:
