@@ -43,7 +43,7 @@ from cumuliform.render import sky_kernels as SK
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "brick_exit", "sun_depth_at",
+    "render_kernel", "box_interval", "brick_exit", "brick_max", "sun_depth_at",
 ]
 
 BRICK = 8
@@ -265,32 +265,31 @@ def march_optical_depth(density, scale, h, dx, dy, dz, step_voxels):
 
 
 @njit(cache=True, parallel=True)
-def occupancy(density, brick):
-    """uint8 (ceil(nz/B), ceil(ny/B), ceil(nx/B)): 1 where voxels [bB, (b+1)B] (inclusive, the trilinear
-    footprint of the brick's coordinate range [bB, (b+1)B)) hold any non-zero value."""
+def brick_max(density, brick):
+    """float32 (ceil(nz/B), ceil(ny/B), ceil(nx/B)): the largest value of voxels [bB, (b+1)B] (inclusive, the
+    trilinear footprint of the brick's coordinate range [bB, (b+1)B)): what a trilinear sample inside the brick can
+    take at most. The march skips bricks whose maximum is 0, the path tracer bounds delta tracking by it."""
     nz, ny, nx = density.shape
     mz = (nz + brick - 1) // brick
     my = (ny + brick - 1) // brick
     mx = (nx + brick - 1) // brick
-    occ = np.zeros((mz, my, mx), dtype=np.uint8)
+    out = np.zeros((mz, my, mx), dtype=np.float32)
     for b in prange(mz * my):
         bz = b // my
         by = b % my
         for bx in range(mx):
-            found = False
+            m = np.float32(0.0)
             for k in range(bz * brick, min(nz, (bz + 1) * brick + 1)):
                 for j in range(by * brick, min(ny, (by + 1) * brick + 1)):
                     for i in range(bx * brick, min(nx, (bx + 1) * brick + 1)):
-                        if density[k, j, i] != 0.0:
-                            found = True
-                            break
-                    if found:
-                        break
-                if found:
-                    break
-            if found:
-                occ[bz, by, bx] = 1
-    return occ
+                        m = max(m, density[k, j, i])
+            out[bz, by, bx] = m
+    return out
+
+
+def occupancy(density: np.ndarray, brick: int) -> np.ndarray:
+    """uint8 per brick: 1 where ``brick_max`` is not 0 (the density is non-negative)."""
+    return (brick_max(density, brick) > 0.0).astype(np.uint8)
 
 
 @njit(cache=True, fastmath=True, inline="always")

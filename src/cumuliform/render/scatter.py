@@ -40,7 +40,7 @@ import numpy as np
 from numba import njit, prange
 
 from cumuliform.render import sky_kernels as SK
-from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit,
+from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit, brick_max,
                                        sun_depth_at)
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
@@ -63,26 +63,10 @@ def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) 
     return f, albedo * (1.0 - lost) / f, g_star, back_weight / (1.0 - lost)
 
 
-@njit(cache=True, parallel=True)
-def brick_majorant(density, scale, brick):
-    """float32 (ceil(nz/B), ceil(ny/B), ceil(nx/B)): the largest extinction a trilinear sample inside each brick can
-    take (the maximum over the voxels of its footprint, as ``kernels.occupancy``), slightly raised."""
-    nz, ny, nx = density.shape
-    mz = (nz + brick - 1) // brick
-    my = (ny + brick - 1) // brick
-    mx = (nx + brick - 1) // brick
-    out = np.zeros((mz, my, mx), dtype=np.float32)
-    for b in prange(mz * my):
-        bz = b // my
-        by = b % my
-        for bx in range(mx):
-            m = 0.0
-            for k in range(bz * brick, min(nz, (bz + 1) * brick + 1)):
-                for j in range(by * brick, min(ny, (by + 1) * brick + 1)):
-                    for i in range(bx * brick, min(nx, (bx + 1) * brick + 1)):
-                        m = max(m, density[k, j, i])
-            out[bz, by, bx] = np.float32(m * scale * 1.0001)
-    return out
+def brick_majorant(density: np.ndarray, scale: float, brick: int) -> np.ndarray:
+    """float32 per brick: the largest extinction a trilinear sample inside it can take (``kernels.brick_max``),
+    slightly raised."""
+    return (brick_max(density, brick).astype(np.float64) * scale * 1.0001).astype(np.float32)
 
 
 @njit(cache=True, inline="always")
