@@ -90,6 +90,7 @@ def _preset(scene: Scene, folder: Path, width: int, height: int) -> tuple[dict, 
     row = {
         "preset": scene.name, "figure": scene.figure, "description": scene.description,
         "steps": scene.steps, "paper_particles": scene.paper.cloud_particles, "particles": stats["cloud_particles"],
+        "ratio": stats["cloud_particles"] / scene.paper.cloud_particles if scene.paper.cloud_particles else None,
         "paper_time_s": scene.paper.time_s, "time_s": ours_s, "per_level": stats["cloud_particles_per_level"],
         "copies_per_level": stats["copies_per_level"], "species": list(scene.mapping.species),
     }
@@ -181,9 +182,8 @@ def _table1_markdown(rows: list[dict]) -> str:
     lines = ["| preset | paper figure | species | steps | cloud particles: paper | ours | ours / paper "
              "| time: paper (Pentium 4, s) | ours (this machine, s) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        ratio = r["particles"] / r["paper_particles"] if r["paper_particles"] else None
         lines.append(f"| {r['preset']} | {r['figure'] or '-'} | {', '.join(r['species'])} | {r['steps']} "
-                     f"| {_n(r['paper_particles'])} | {_n(r['particles'])} | {_n(ratio, 3)} "
+                     f"| {_n(r['paper_particles'])} | {_n(r['particles'])} | {_n(r['ratio'], 3)} "
                      f"| {_n(r['paper_time_s'], 1)} | {_n(r['time_s'], 2)} |")
     return "\n".join(lines) + "\n"
 
@@ -194,11 +194,10 @@ def _page(rows: list[dict], figures: list[dict], bases: list[dict], spectra: lis
              "<th>steps</th><th>cloud particles: paper</th><th>ours</th><th>ours / paper</th>"
              "<th>copies per level</th><th>time: paper (Pentium 4, s)</th><th>ours (this machine, s)</th></tr>"]
     for r in rows:
-        ratio = r["particles"] / r["paper_particles"] if r["paper_particles"] else None
         table.append(
             f"<tr class='row'><td>{r['preset']}</td><td>{r['figure'] or '-'}</td><td>{html.escape(r['description'])}"
             f"</td><td>{', '.join(r['species'])}</td><td>{r['steps']}</td><td>{_n(r['paper_particles'])}</td>"
-            f"<td>{_n(r['particles'])}</td><td>{_n(ratio, 3)}</td><td>{r['copies_per_level']}</td>"
+            f"<td>{_n(r['particles'])}</td><td>{_n(r['ratio'], 3)}</td><td>{r['copies_per_level']}</td>"
             f"<td>{_n(r['paper_time_s'], 1)}</td><td>{_n(r['time_s'], 2)}</td></tr>")
     table.append("</table>")
     figs = []
