@@ -130,6 +130,22 @@ def reference_halves(cache: Path, scene: str, view: str, density: np.ndarray, gr
     return halves[0], halves[1]
 
 
+def exact_halves(cache: Path, scene: str, view: str, density: np.ndarray, grid: GridSpec, camera: Camera,
+                 sun: Sun) -> tuple[np.ndarray, np.ndarray]:
+    """cumuliform's own exact path tracer (no delta-M, 1,024 unfiltered paths per pixel, a 4 x 4 march), two
+    halves (seeds 1, 2): a second reference, tens of seconds a half where Mitsuba needs minutes to an hour."""
+    halves = []
+    for seed in (1, 2):
+        path = cache / f"{scene}_{view}_{camera.width}x{camera.height}_exact1024_s{seed}.npy"
+        if not path.exists():
+            cache.mkdir(parents=True, exist_ok=True)
+            settings = RenderSettings(ms_delta_m=False, ms_samples=1024, ms_paths=10**9, ms_filter=0.0,
+                                      antialias=False, supersample=4, seed=seed)
+            np.save(path, render(density, grid, camera, sun, None, None, settings=settings))
+        halves.append(np.load(path))
+    return halves[0], halves[1]
+
+
 def cloud_mask(density: np.ndarray, grid: GridSpec, camera: Camera, threshold: float = 0.05) -> np.ndarray:
     """Pixels whose opacity (4x4 rays, the march's transmittance) exceeds ``threshold``."""
     t = render(density, grid, camera, None, Sky(colour=(1, 1, 1), strength=1.0), None,
@@ -156,18 +172,45 @@ def accuracy(args, variant: str) -> list[dict]:
             mask = cloud_mask(density, grid, camera)
             row = {"scene": scene, "view": view, "size": [camera.width, camera.height],
                    "reference_spp": 2 * spp, "cloud_pixels": int(mask.sum())}
+            exact = exact_halves(Path(args.cache), scene, view, density, grid, camera, sun)
             for label, settings in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves"))):
                 render(density, grid, camera.with_size(8, 8), sun, None, None, settings=settings)
                 seconds, image = best_of(args.repeat, lambda: render(density, grid, camera, sun, None, None,
                                                                      settings=settings))
                 error = cloud_error(image, halves, mask)
                 row[label] = {"seconds": round(seconds, 3)} | {k: round(v, 4) for k, v in error.items()}
+                row[label]["against_exact"] = {k: round(v, 4) for k, v in cloud_error(image, exact, mask).items()
+                                               if k in ("mean_ratio", "corrected", "noise")}
+            if args.pictures:
+                side_by_side(Path(args.pictures) / f"ms_vs_mitsuba_{scene}_{view}.png", view, halves,
+                             f"Mitsuba 2x{spp}", density, grid, camera, sun)
             if args.equal_error:
                 row["mitsuba"] = equal_error(density, grid, camera, sun, halves, mask, spp, variant,
                                              row["path"], render_mitsuba)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr)
     return rows
+
+
+def side_by_side(path: Path, view: str, halves: tuple[np.ndarray, np.ndarray], label: str, density: np.ndarray,
+                 grid: GridSpec, camera: Camera, sun: Sun) -> None:
+    """The reference, the default shading and the octaves next to each other (exposure 4, enlarged 2x)."""
+    from PIL import Image, ImageDraw
+
+    from cumuliform.render import tonemap
+
+    images = (0.5 * (halves[0] + halves[1]), render(density, grid, camera, sun, None, None),
+              render(density, grid, camera, sun, None, None, settings=RenderSettings(ms_model="octaves")))
+    tiles = [Image.fromarray(tonemap(x, 4.0)).resize((2 * camera.width, 2 * camera.height), Image.NEAREST)
+             for x in images]
+    width, height = tiles[0].size
+    canvas = Image.new("RGB", (3 * width + 20, height + 14), (30, 30, 30))
+    draw = ImageDraw.Draw(canvas)
+    for i, (tile, text) in enumerate(zip(tiles, (f"{view}: {label}", "default", "octaves"))):
+        canvas.paste(tile, (i * (width + 10), 14))
+        draw.text((i * (width + 10) + 2, 1), text, fill=(230, 230, 230))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    canvas.save(path, optimize=True)
 
 
 def equal_error(density, grid, camera, sun, halves, mask, spp, variant, ours, render_mitsuba) -> dict:
@@ -278,6 +321,7 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--no-equal-error", dest="equal_error", action="store_false")
     parser.add_argument("--cached-only", action="store_true", help="skip views whose Mitsuba halves are not cached")
+    parser.add_argument("--pictures", default="", help="folder for side-by-side pictures of every view")
     parser.add_argument("--scenes", default="", help="comma-separated subset of validation,primitive,fig6")
     parser.add_argument("--reference-spp", default="validation=128,primitive=64,fig6=32",
                         help="samples per half per scene, e.g. validation=128,primitive=64,fig6=32")

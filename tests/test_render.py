@@ -178,7 +178,7 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
         j0, j1, fy = kernels._axis(uy, ny)
         i0, i1, fx = kernels._axis(ux, nx)
         sigma = k * kernels._trilinear(d, k0, k1, fz, j0, j1, fy, i0, i1, fx)
-        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux, sigma)
+        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux)
         t0, t1 = kernels.box_interval(ux, uy, uz, direction[0], direction[1], direction[2], -0.5, -0.5, -0.5,
                                       nx - 0.5, ny - 0.5, nz - 0.5)
         ts = (np.arange(4000) + 0.5) * t1 / 4000
@@ -186,6 +186,41 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
         want = k * h * float(trilinear(d, points).sum()) * t1 / 4000
         errors.append(abs(math.exp(-got) - math.exp(-want)))
     assert max(errors) < 0.03 and np.mean(errors) < 0.003
+
+
+VOXEL_THICK = ((0.45, 0.5, 0.5, 0.35, 6e-3), (0.6, 0.3, 0.7, 0.25, 4e-3))
+"""12 optical depths per 20 m voxel at the peak, as the splatted clouds of the benchmarks (6-15 mean free paths per
+voxel): the lit skin is thinner than a voxel."""
+
+
+@pytest.mark.parametrize("direction", [(-0.5, -0.4, 0.75), (0.3, 0.85, 0.42)])
+def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
+    """The sun's transmittance at random points in a cloud with 12 optical depths per voxel, weighted by the
+    extinction there (what single scattering sums), within 1 % of a fine march's: Simpson's rule on each segment
+    (exact for the trilinear field's cubic along a ray within a cell); the trapezoid rule gave 0.979 and 0.994."""
+    d = blobs(centres=VOXEL_THICK)
+    h, k = 20.0, 100.0
+    direction = np.array(direction) / np.linalg.norm(direction)
+    tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
+    nz, ny, nx = d.shape
+    points = np.random.default_rng(1).uniform(0, 1, (3000, 3)) * (np.array([nz, ny, nx]) - 1)
+    got, want, weight = [], [], []
+    for uz, uy, ux in points:
+        k0, k1, fz = kernels._axis(uz, nz)
+        j0, j1, fy = kernels._axis(uy, ny)
+        i0, i1, fx = kernels._axis(ux, nx)
+        sigma = k * kernels._trilinear(d, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+        if sigma <= 0.0:
+            continue
+        got.append(kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux))
+        _, t1 = kernels.box_interval(ux, uy, uz, direction[0], direction[1], direction[2], -0.5, -0.5, -0.5,
+                                     nx - 0.5, ny - 0.5, nz - 0.5)
+        ts = (np.arange(2000) + 0.5) * t1 / 2000
+        want.append(k * h * float(trilinear(d, np.array([ux, uy, uz]) + ts[:, None] * direction).sum()) * t1 / 2000)
+        weight.append(sigma)
+    got, want, weight = map(np.array, (got, want, weight))
+    assert len(weight) > 400 and np.median(want) > 5.0
+    assert (weight * np.exp(-got)).sum() / (weight * np.exp(-want)).sum() == pytest.approx(1.0, abs=0.01)
 
 
 # --- images --------------------------------------------------------------------------------------------------------
@@ -320,7 +355,7 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
             for tm, dt in zip(mids, ends - starts):
                 u = (camera.position + tm * ray - lo) / h - 0.5
                 sigma = k * float(trilinear(d, u))
-                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, u[2], u[1], u[0], sigma)
+                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, u[2], u[1], u[0])
                 j = sun.irradiance * np.exp(-tau) / (4 * np.pi) + j_amb
                 colours.append(settings.albedo * j)
                 alphas.append(1.0 - np.exp(-sigma * dt))
@@ -540,3 +575,78 @@ def test_delta_m_walk_agrees_with_the_exact_estimator():
     noise = lambda pair: float(np.sqrt(np.mean((pair[0] - pair[1]) ** 2)))  # noqa: E731
     assert abs(mean(scaled) / mean(exact) - 1.0) < 0.03
     assert noise(scaled) < noise(exact)
+
+
+def test_mis_directions_estimate_the_second_order_phase_product():
+    """The first vertex's directions, drawn half from the phase function around the view and half around the sun
+    (one-sample MIS): the mean of weight x phase(sun . e) equals the integral of phase(d . e) phase(s . e) over the
+    sphere (quadrature), with every weight at most 2."""
+    from cumuliform.render.scatter import _mis_direction, _phase, _seed
+
+    gf, gb, w = 0.8, -0.3, 0.2
+    d = np.array([0.0, 1.0, 0.0])
+    s = np.array([0.0, math.cos(math.radians(33.0)), math.sin(math.radians(33.0))])
+    from numba import njit
+
+    @njit
+    def estimate(n):  # compiled: the random state stays an unsigned 64-bit integer
+        state = _seed(7, 0, 0)
+        total, worst = 0.0, 0.0
+        for _ in range(n):
+            ex, ey, ez, weight, state = _mis_direction(d[0], d[1], d[2], s[0], s[1], s[2], gf, gb, w, state)
+            total += weight * _phase(ex * s[0] + ey * s[1] + ez * s[2], gf, gb, w)
+            worst = max(worst, weight)
+        return total, worst
+
+    n = 400_000
+    total, worst = estimate(n)
+    theta = (np.arange(1200) + 0.5) * math.pi / 1200
+    phi = (np.arange(600) + 0.5) * 2 * math.pi / 600
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    e = np.stack([np.sin(t) * np.cos(p), np.cos(t), np.sin(t) * np.sin(p)], axis=-1)  # polar axis along d
+    cd, cs = e @ d, e @ s
+    integral = float((two_lobe_hg(cd, gf, gb, w) * two_lobe_hg(cs, gf, gb, w) * np.sin(t)).sum()
+                     * (math.pi / 1200) * (2 * math.pi / 600))
+    assert total / n == pytest.approx(integral, rel=0.02)
+    assert worst <= 2.0 + 1e-9
+
+
+def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
+    """The second pass shares its budget in proportion to the cells' (pooled) standard deviation per path: a
+    noisy half gets more paths than a quiet one, every occupied cell keeps a floor, empty cells get none."""
+    from cumuliform.render.renderer import _adaptive_samples
+
+    rows, cols, n0 = 8, 12, 4
+    pilot_n = np.full((rows, cols), n0, dtype=np.int32)
+    pilot_n[:, -2:] = 0  # empty
+    pilot = np.zeros((rows, cols, 5))
+    rng = np.random.default_rng(3)
+    for r in range(rows):
+        for c in range(cols - 2):
+            spread = 1.0 if c < 5 else 0.05  # the left cells' paths disagree 20x more
+            x = 1.0 + spread * rng.standard_normal(n0)
+            pilot[r, c, 0] = x.sum()
+            pilot[r, c, 4] = (x * x).sum()
+    extra = _adaptive_samples(pilot, pilot_n, 10_000, 1.0)
+    assert abs(int(extra.sum()) - 10_000) <= rows * cols
+    assert (extra[:, -2:] == 0).all() and (extra[:, :-2] > 0).all()
+    assert extra[:, :4].mean() > 8 * extra[:, 6:-2].mean()
+    assert (_adaptive_samples(pilot, pilot_n, 0, 1.0) == 0).all()
+
+
+def test_the_filter_smooths_noise_but_keeps_a_rim_beyond_the_noise():
+    """The cross-bilateral filter's noise term: two cells whose estimates differ by many standard deviations of
+    their noise (a one-cell bright rim) keep their values; noise within its own deviation is smoothed."""
+    from cumuliform.render.renderer import _bilateral
+
+    rows, cols = 9, 9
+    alpha = np.ones((rows, cols))
+    guide = np.zeros((rows, cols))
+    noisy = 1.0 + 0.1 * np.random.default_rng(4).standard_normal((rows, cols))
+    smoothed = _bilateral(noisy, alpha, guide, 1.0, noisy, np.full((rows, cols), 0.01))
+    assert smoothed.std() < 0.6 * noisy.std()
+    rim = np.ones((rows, cols))
+    rim[:, 4] = 5.0
+    kept = _bilateral(rim, alpha, guide, 1.0, rim, np.full((rows, cols), 0.01))
+    np.testing.assert_allclose(kept[:, 4], 5.0, rtol=1e-3)
+    np.testing.assert_allclose(kept[:, 0], 1.0, rtol=1e-3)

@@ -11,11 +11,11 @@ Kernels:
   one sweep plane by plane away from that direction (the planes are those of the array's axis 0: callers permute
   the grid so that axis 0 is the direction's dominant axis). Each voxel's ray is followed back to the previous
   plane, whose optical depth is interpolated there (clamped Catmull-Rom) and whose extinction bilinearly; the
-  segment in between is integrated with the trapezoid rule. A ray that leaves through a side face before reaching
+  segment in between (inside one trilinear cell: a cubic) is integrated with Simpson's rule. A ray that leaves through a side face before reaching
   the previous plane gets its own voxel's extinction over the part of the step inside the box. Sequential over
   planes, parallel within a plane.
-* ``sun_depth_at``: the optical depth toward the sun from any point: to the next swept plane, plus that plane's
-  interpolated value (what the camera march uses).
+* ``sun_depth_at``: the optical depth toward the sun from any point: a short march through the first voxels,
+  then the sweep's value interpolated where it ends (what the camera march and the path tracer use).
 * ``column_optical_depth``: optical depth straight up, and of whole columns (the ambient light's occlusion).
 * ``march_optical_depth``: the same optical depths as the sweep by marching a ray per voxel (slow; the tests'
   reference).
@@ -175,7 +175,8 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
     The previous plane's optical depth is interpolated with a clamped Catmull-Rom cubic: bilinear interpolation
     of the (convex) optical depth near a lit surface overestimates it; measured on the validation cloud with an
     oblique sun, bilinear made the sunlit voxels (tau < 4) 5 % too dark against a fine per-voxel march, the
-    cubic 0.2 %. Its extinction is interpolated bilinearly (the trilinear field's own values)."""
+    cubic 0.2 %. Its extinction is interpolated bilinearly (the trilinear field's own values), the segment's
+    midpoint trilinearly."""
     n0, n1, n2 = density.shape
     tau = np.empty((n0, n1, n2), dtype=np.float32)
     a0 = abs(d0)
@@ -213,7 +214,11 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
                     i0, i1, fx = _axis(q2, n2)
                     tp = _cubic_plane(tau, prev, q1, q2)
                     sp = scale * _bilinear_plane(density, prev, j0, j1, fy, i0, i1, fx)
-                    tau[k, j, i] = tp + 0.5 * length * (here + sp)
+                    mk0, mk1, mfz = _axis(k + 0.5 * step, n0)
+                    mj0, mj1, mfy = _axis(j + 0.5 * o1, n1)
+                    mi0, mi1, mfx = _axis(i + 0.5 * o2, n2)
+                    mid = scale * _trilinear(density, mk0, mk1, mfz, mj0, mj1, mfy, mi0, mi1, mfx)
+                    tau[k, j, i] = tp + length / 6.0 * (here + 4.0 * mid + sp)
     return tau
 
 
@@ -303,6 +308,16 @@ def _ms_transmittance(tau, oct_a, oct_b):
     return acc / norm
 
 
+NEAR_STEP = 0.5
+"""Step (voxels) of the march toward the sun that precedes the sweep's interpolation (midpoint rule: 0.75 left
+the extinction-weighted transmittance 1.6 % too high in a cloud of 12 optical depths per voxel, 0.5 within 1 %)."""
+NEAR_STEPS = 6
+"""Steps of that march: 3 voxels (docs/rendering.md section 4: 2 voxels left 11.5 %, 5 voxels 6.0 % of the
+single-scattering error toward the sun that 3 voxels leave at 7.5 %)."""
+NEAR_CUTOFF = 10.0
+"""Optical depth after which the march stops (transmittance 5e-5)."""
+
+
 @njit(cache=True, fastmath=True, inline="always")
 def _pick(m, a, b, c):
     if m == 0:
@@ -313,14 +328,77 @@ def _pick(m, a, b, c):
 
 
 @njit(cache=True, fastmath=True)
-def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma_here):
+def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
+    """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order); ``h``
+    is the voxel edge (m).
+
+    The first ``NEAR_STEPS`` x ``NEAR_STEP`` voxels toward the sun are marched (midpoint rule), the rest is the
+    sweep's (``_swept_depth_at`` from where the march ends): in clouds whose voxels are many mean free paths thick
+    the lit skin is thinner than a voxel, and interpolating the sweep across it made the single scattering of the
+    default primitive seen toward the sun 32 % (relative RMSE) from Mitsuba's, with the march 7.5 %. The march
+    stops once it has counted ``NEAR_CUTOFF`` optical depths."""
+    nz, ny, nx = density.shape
+    dz = sp[iperm[0]]
+    dy = sp[iperm[1]]
+    dx = sp[iperm[2]]
+    tau = 0.0
+    z, y, x = uz, uy, ux
+    for _ in range(NEAR_STEPS):
+        zm = z + 0.5 * NEAR_STEP * dz
+        ym = y + 0.5 * NEAR_STEP * dy
+        xm = x + 0.5 * NEAR_STEP * dx
+        if not (-0.5 <= zm <= nz - 0.5 and -0.5 <= ym <= ny - 0.5 and -0.5 <= xm <= nx - 0.5):
+            return tau + _to_box_face(density, scale, h, z, y, x, dz, dy, dx)
+        k0, k1, fz = _axis(zm, nz)
+        j0, j1, fy = _axis(ym, ny)
+        i0, i1, fx = _axis(xm, nx)
+        tau += scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx) * NEAR_STEP * h
+        z += NEAR_STEP * dz
+        y += NEAR_STEP * dy
+        x += NEAR_STEP * dx
+        if tau > NEAR_CUTOFF:
+            return tau
+    k0, k1, fz = _axis(z, nz)
+    j0, j1, fy = _axis(y, ny)
+    i0, i1, fx = _axis(x, nx)
+    return tau + _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, z, y, x,
+                                 scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx))
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _to_box_face(density, scale, h, z, y, x, dz, dy, dx):
+    """Optical depth from (z, y, x) to the grid's box face along d, its extinction taken constant (the last
+    fraction of a step before the face)."""
+    nz, ny, nx = density.shape
+    t = 1e30
+    if dz > 1e-12:
+        t = min(t, (nz - 0.5 - z) / dz)
+    elif dz < -1e-12:
+        t = min(t, (-0.5 - z) / dz)
+    if dy > 1e-12:
+        t = min(t, (ny - 0.5 - y) / dy)
+    elif dy < -1e-12:
+        t = min(t, (-0.5 - y) / dy)
+    if dx > 1e-12:
+        t = min(t, (nx - 0.5 - x) / dx)
+    elif dx < -1e-12:
+        t = min(t, (-0.5 - x) / dx)
+    t = max(t, 0.0)
+    k0, k1, fz = _axis(z, nz)
+    j0, j1, fy = _axis(y, ny)
+    i0, i1, fx = _axis(x, nx)
+    return scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx) * t * h
+
+
+@njit(cache=True, fastmath=True)
+def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma_here):
     """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order) and
     extinction ``sigma_here`` (1/m) there; ``h`` is the voxel edge (m).
 
     ``tau_p`` is the sweep's result in its own layout (axis 0 = the sun's dominant axis): ``tau_p``'s axis m is the
     density's axis ``perm[m]`` (``iperm`` is the inverse), and ``sp`` the sun direction in ``tau_p``'s axis
     order. The ray is followed to the next plane of voxel centres toward the sun, where the sweep's optical depth
-    is interpolated (clamped Catmull-Rom, as in the sweep) and the segment in between is added by the trapezoid
+    is interpolated (clamped Catmull-Rom, as in the sweep) and the segment in between is added by Simpson's
     rule. Interpolating the optical depth trilinearly instead would overestimate it at lit surfaces (it is convex
     along the ray): 2.5 % too dark a single-scattering image of the validation cloud."""
     n0, n1, n2 = tau_p.shape
@@ -360,7 +438,11 @@ def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma_he
     j0, j1, fy = _axis(_pick(iperm[1], fplane, q1, q2), ny)
     i0, i1, fx = _axis(_pick(iperm[2], fplane, q1, q2), nx)
     sq = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
-    return tq + 0.5 * h * (sigma_here + sq) * t
+    k0, k1, fz = _axis(uz + 0.5 * (_pick(iperm[0], fplane, q1, q2) - uz), nz)
+    j0, j1, fy = _axis(uy + 0.5 * (_pick(iperm[1], fplane, q1, q2) - uy), ny)
+    i0, i1, fx = _axis(ux + 0.5 * (_pick(iperm[2], fplane, q1, q2) - ux), nx)
+    sm = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+    return tq + h * t / 6.0 * (sigma_here + 4.0 * sm + sq)
 
 
 @njit(cache=True, fastmath=True)
@@ -376,11 +458,7 @@ def _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, density, scale, origin, h,
     ux = (gx + t * sx - lox) / h - 0.5
     uy = (gy + t * sy - loy) / h - 0.5
     uz = (t * sz - loz) / h - 0.5
-    i0, i1, fx = _axis(ux, nx)
-    j0, j1, fy = _axis(uy, ny)
-    k0, k1, fz = _axis(uz, nz)
-    sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
-    return sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
+    return sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -600,7 +678,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             k0, k1, fz = _axis(uz, nz)
             sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
             if sigma > 0.0:
-                ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma)
+                ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux)
                 if halving:  # b = 1/2: exp(-b^o tau) = exp(-b^(o+1) tau)^2, one exp for all octaves
                     e = math.exp(-oct_b[n_oct - 1] * ts)
                     sun = phase[n_oct - 1] * e

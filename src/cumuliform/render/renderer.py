@@ -59,6 +59,9 @@ SHADINGS = ("physical", "paper")
 MS_MODELS = ("path", "octaves")
 MS_FILTER_RANGE = 2.0
 """Range (natural log of the march's radiance per unit opacity) of the multiple-scattering filter's guide."""
+MS_FILTER_KAPPA = 2.0
+"""How many standard deviations of their noise two cells' estimates may differ by and still mix (1: 10 % error
+on the validation side view against 7 % with 2; 3 and 4 blur the rims toward the sun again)."""
 ANTIALIAS_SUPERSAMPLE = 2
 """Rays per axis where ``antialias`` marches a pixel again: 2 x 2 reached 4.3 % of 4 x 4 supersampling on fig5 at
 160 x 90 for half a ray more per pixel, where 3 x 3 reached 5.5 % and 4 x 4 6.2 % (fewer pixels fit the budget)."""
@@ -95,11 +98,13 @@ class RenderSettings:
     scattering, docs/rendering.md); ``"octaves"``: the octave approximation (fast, about half as bright as a path
     tracer on thick clouds)."""
     ms_samples: int = 128
-    """``"path"``: paths per multiple-scattering cell (1..65536), fewer where ``ms_paths`` runs out; the noise
-    falls as 1/sqrt(samples)."""
+    """``"path"``: paths per multiple-scattering cell on average (1..65536; a quarter evenly, the rest where the
+    first quarter's paths disagree most), fewer where ``ms_paths`` runs out; the noise falls as
+    1/sqrt(samples)."""
     ms_paths: int = 200_000
     """``"path"``: the most paths per image (>= 1): a time budget (about a second here for a frame of thick
-    clouds). Cells with cloud share it; each gets min(ms_samples, ms_paths // cells with cloud), at least one."""
+    clouds). Cells with cloud share it: min(ms_samples, ms_paths // cells with cloud) each on average, at least
+    one."""
     ms_pixels: int = 20000
     """``"path"``: the most multiple-scattering cells per image (>= 1): larger images trace one cell per block of
     n x n pixels, n the smallest that fits, and interpolate (multiply scattered light is smooth)."""
@@ -452,8 +457,8 @@ def render(
             if edges.size:
                 march(edges, ANTIALIAS_SUPERSAMPLE)
         if path_traced:
-            ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir, settings, alpha, out,
-                                      env, below, ground is not None)
+            ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir,
+                                      float(sun_irr.mean()), settings, alpha, out, env, below, ground is not None)
             if env.physical:
                 out += ms[..., None] * tint[..., :3] + ms_sky * tint[..., 3:]
             else:
@@ -524,7 +529,8 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
 
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
-                 origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, settings: RenderSettings,
+                 origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, sun_weight: float,
+                 settings: RenderSettings,
                  alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
@@ -547,15 +553,24 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
         f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
     maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
     forward, right, true_up = camera.basis()
-    ms = np.empty((rows, cols), dtype=np.float32)
-    sky = np.zeros((rows, cols, 3) if env.physical else (1, 1, 3), dtype=np.float32)
-    samples = max(1, min(settings.ms_samples, settings.ms_paths // max(1, int(occupied.sum()))))
-    scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
-                      settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
-                      back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
-                      math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
-                      settings.seed, occupied, ms, env.physical, env.skyview, env.geo, below, has_ground,
-                      env.ground_far, sky)
+    sums = np.zeros((rows, cols, 5))
+
+    def trace(samples: np.ndarray, stream: int) -> np.ndarray:
+        scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
+                          settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
+                          back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
+                          math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
+                          settings.seed, stream, sun_weight, sums, env.physical, env.skyview, env.geo, below,
+                          has_ground, env.ground_far)
+        return sums.copy()
+
+    pilot_n, adaptive_n = _ms_allocation(occupied, settings)
+    pilot = trace(pilot_n, 0)
+    extra_n = _adaptive_samples(pilot, pilot_n, adaptive_n, sun_weight)
+    total = pilot + trace(extra_n, 1) if extra_n.any() else pilot
+    n = np.maximum(pilot_n + extra_n, 1)[..., None]
+    ms = (total[..., 0] / n[..., 0]).astype(np.float32)
+    sky = (total[..., 1:4] / n).astype(np.float32)
     channels = [ms] + ([sky[..., c] for c in range(3)] if env.physical else [])
     # cell opacity: the mean over the cell's pixels inside the image
     inside = np.zeros_like(pad)
@@ -571,7 +586,14 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
             guide = np.log(np.maximum(cell_lum / np.maximum(cell_alpha, 1e-6), floor))
         else:
             guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
-        per_alpha = [_bilateral(c, cell_alpha, guide, settings.ms_filter, MS_FILTER_RANGE) for c in channels]
+        # the cells' value per unit opacity and the variance of its estimate (pooled over 3 x 3 cells)
+        value = sun_weight * total[..., 0] + total[..., 1:4].sum(axis=2) / 3.0
+        count = n[..., 0].astype(np.float64)
+        var_mean = np.maximum(total[..., 4] / count - (value / count) ** 2, 0.0) / count
+        pooled = _box3(var_mean) / np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
+        safe = np.maximum(cell_alpha, 1e-6)
+        per_alpha = [_bilateral(c, cell_alpha, guide, settings.ms_filter, value / count / safe, pooled / safe**2)
+                     for c in channels]
     else:
         per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
     if block == 1:
@@ -583,13 +605,59 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     return images[0], (np.stack(images[1:], axis=-1) if env.physical else None)
 
 
-def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, sigma_range: float) -> np.ndarray:
+ADAPTIVE_PILOT = 0.25
+"""Share of the path budget spent evenly (at least one path per cell) before the rest goes where the paths
+disagree most (docs/rendering.md section 4.1)."""
+
+
+def _ms_allocation(occupied: np.ndarray, settings: RenderSettings) -> tuple[np.ndarray, int]:
+    """(pilot paths per cell (int32), paths left for the adaptive pass): ``ms_samples`` per occupied cell on
+    average, ``ms_paths`` in all at most."""
+    cells = int(occupied.sum())
+    mean = max(1, min(settings.ms_samples, settings.ms_paths // max(1, cells)))
+    pilot = max(1, int(round(ADAPTIVE_PILOT * mean)))
+    return (occupied.astype(np.int32) * pilot), (mean - pilot) * cells
+
+
+def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_weight: float) -> np.ndarray:
+    """Paths per cell (int32) for the second pass: ``budget`` shared in proportion to each cell's standard
+    deviation per path (the pilot's, pooled over its 3 x 3 neighbours: a few paths per cell say little alone),
+    which minimises the sum of the cells' variances; every occupied cell keeps a floor of a tenth of the mean
+    share, and none takes more than 16 times it."""
+    if budget <= 0:
+        return np.zeros_like(pilot_n)
+    n = np.maximum(pilot_n, 1).astype(np.float64)
+    value = sun_weight * pilot[..., 0] + pilot[..., 1:4].sum(axis=2) / 3.0
+    var = np.maximum(pilot[..., 4] / n - (value / n) ** 2, 0.0) * (pilot_n > 0)
+    pooled = _box3(var * n) / np.maximum(_box3(n * (pilot_n > 0)), 1.0)
+    sigma = np.sqrt(pooled) * (pilot_n > 0)
+    occupied = pilot_n > 0
+    if not sigma.any():
+        share = occupied.astype(np.float64)
+    else:
+        mean_sigma = float(sigma[occupied].mean())
+        share = np.clip(sigma, 0.1 * mean_sigma, 16.0 * mean_sigma) * occupied
+    return np.rint(budget * share / share.sum()).astype(np.int32)
+
+
+def _box3(a: np.ndarray) -> np.ndarray:
+    """Sum over each cell's 3 x 3 neighbourhood (zero outside)."""
+    p = np.pad(a, 1)
+    rows, cols = a.shape
+    return sum(p[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+
+
+def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, value: np.ndarray,
+               noise: np.ndarray) -> np.ndarray:
     """Multiple scattering per unit opacity, smoothed: sum w ms / sum w alpha over a (6 sigma + 1)^2 window, with
-    w = exp(-d^2 / 2 sigma^2) exp(-(guide_p - guide_q)^2 / 2 sigma_range^2): cells whose march radiance per unit
-    opacity differs (a sunlit rim next to a shadowed body) do not mix. 0 where no opacity."""
+    w = exp(-d^2 / 2 sigma^2) exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2)
+    exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2 (noise_p + noise_q)): cells whose march radiance per unit
+    opacity differs (a sunlit rim next to a shadowed body) do not mix, nor do cells whose estimates differ by more
+    than their noise (a bright rim only one cell wide, which the guide alone blurred: 24 -> 14 % error on the
+    primitive toward the sun). 0 where no opacity."""
     r = max(1, int(math.ceil(3.0 * sigma)))
     rows, cols = ms.shape
-    pm, pa, pg = (np.pad(np.asarray(x, dtype=np.float64), r) for x in (ms, alpha, guide))
+    pm, pa, pg, pv, pn = (np.pad(np.asarray(x, dtype=np.float64), r) for x in (ms, alpha, guide, value, noise))
     g = np.asarray(guide, dtype=np.float64)
     num = np.zeros((rows, cols))
     den = np.zeros((rows, cols))
@@ -597,7 +665,10 @@ def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: floa
         for dx in range(-r, r + 1):
             window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
             w = math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
-                -0.5 * ((pg[window] - g) / sigma_range) ** 2)
+                -0.5 * ((pg[window] - g) / MS_FILTER_RANGE) ** 2)
+            if dy or dx:
+                w = w * np.exp(-0.5 * (pv[window] - value) ** 2
+                               / (MS_FILTER_KAPPA**2 * (pn[window] + noise) + 1e-30))
             num += w * pm[window]
             den += w * pa[window]
     return np.divide(num, den, out=np.zeros_like(num), where=den > 1e-9).astype(np.float32)

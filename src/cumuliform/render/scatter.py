@@ -6,8 +6,10 @@ image of at most ``ms_pixels`` pixels; docs/rendering.md section 4 has the measu
 Estimator, per camera path (backward from the camera, sun only):
 
 * vertex 0: the first collision along the camera ray (delta tracking in the true medium). Its sun term is single
-  scattering, which the march computes exactly, so it adds nothing here; the path scatters on with the true
-  two-lobe phase function.
+  scattering, which the march computes exactly, so it adds nothing here. The direction out of it is drawn half
+  the time from the phase function around the view and half the time around the sun (one-sample MIS: the
+  second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more second-order estimates are
+  made from it.
 * vertex 1: collision in the true medium; next-event estimation toward the sun with the true phase function and
   the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
   higher ones). Scatters on with the true phase function.
@@ -17,12 +19,13 @@ Estimator, per camera path (backward from the camera, sun only):
   ``f = 1 - (1 - w) g_f^2 albedo``, the albedo ``albedo (1 - (1 - w) g_f^2) / f``; next-event estimation with the
   scaled phase function through ``exp(-f tau_sun)``. Higher orders forget the forward peak's detail; what the
   scaling buys is a phase function with a 10x lower peak, which is where an exact estimator's variance comes from.
+  A weight window keeps the path weight times the light still to be found near ``1 / WINDOW``: Russian roulette
+  below it, splitting above it (the copies wait on a small stack).
 
 Free flights are delta tracking against per-brick majorants (``brick_majorant``); the sun's optical depth at a
-vertex is the march's (``kernels.sun_depth_at``: the swept grid plus the segment to the next plane). Russian
-roulette on the path weight times the vertex's scaled sun transmittance ends paths that wander deep into a cloud
-(unbiased: survivors are reweighted). Every pixel has its own random stream, seeded from (seed, pixel): the
-image does not depend on the thread count.
+vertex is the march's (``kernels.sun_depth_at``). Every cell of every pass has its own random stream, seeded from
+(seed, pass, cell): the image does not depend on the thread count. The kernel returns sums and sums of squares
+per cell, so that the renderer can spend a second pass where the first one's paths disagree.
 
 Under the physical sky (``physical``) a path that leaves the grid after any vertex also brings the light it
 finds there (RGB): the sky view's radiance in its direction, or the lit ground's (``below``, the radiance under
@@ -51,6 +54,23 @@ thick clouds, whose bricks then span both air and the cloud's core)."""
 
 MAX_DEPTH = 1024
 """Longest path (vertices); with albedo 0.99 and roulette, practically unbounded."""
+
+SECOND_ORDER_SPLITS = 1
+"""Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
+second-order variance for 10-25 % more time)."""
+
+DELTA_M_FROM = 2
+"""The first vertex of the delta-M-scaled walk (docs/rendering.md section 4.1; 3 made the views 4-11 % too bright:
+the last exact vertex samples the true phase function's forward peak, which the scaled medium counts again)."""
+
+WINDOW = 2.0
+"""The weight window's scale: paths split or end so that weight x importance stays near 1 / WINDOW."""
+
+MAX_SPLIT = 8
+"""Most copies one split makes."""
+
+STACK = 64
+"""Copies waiting per path at most."""
 
 
 def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) -> tuple[float, float, float, float]:
@@ -130,7 +150,7 @@ def _turn(dx, dy, dz, c, phi):
 @njit(cache=True, fastmath=True)
 def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scale, brick, origin, h, state):
     """Delta tracking from t to t_end against the brick majorants (times ``maj_scale``): (t of the collision, or
-    -1 if the ray leaves, the extinction there, state)."""
+    -1 if the ray leaves, state)."""
     nz, ny, nx = density.shape
     mz, my, mx = maj.shape
     inv_h = 1.0 / h
@@ -158,8 +178,8 @@ def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scal
             sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
             state, u = _uniform(state)
             if u * m < sigma:
-                return t, sigma, state
-    return -1.0, 0.0, state
+                return t, state
+    return -1.0, state
 
 
 @njit(cache=True, fastmath=True)
@@ -181,30 +201,74 @@ def _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has
     return SK.sky_rgb(skyview, geo, dx, dy, dz)
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _phase(c, g_forward, g_back, back_weight):
+    """The two-lobe phase function at cos(theta) = c (1/sr)."""
+    return (1.0 - back_weight) * _hg(c, g_forward) + back_weight * _hg(c, g_back)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state):
+    """(ex, ey, ez, state): a direction scattered from d by the two-lobe phase function."""
+    state, u1 = _uniform(state)
+    state, u2 = _uniform(state)
+    state, u3 = _uniform(state)
+    g = g_back if u1 < back_weight else g_forward
+    ex, ey, ez = _turn(dx, dy, dz, _hg_cos(g, u2), 2.0 * math.pi * u3)
+    return ex, ey, ez, state
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state):
+    """(ex, ey, ez, w, state): a direction out of a vertex reached along d, drawn half the time from the phase
+    function around d and half the time from the phase function around the sun's direction s (one-sample MIS,
+    balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 2, and ``phase(s.e)`` is the second order's phase
+    factor at the next vertex."""
+    state, u = _uniform(state)
+    if u < 0.5:
+        ex, ey, ez, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
+    else:
+        ex, ey, ez, state = _phase_direction(sx, sy, sz, g_forward, g_back, back_weight, state)
+    pa = _phase(ex * dx + ey * dy + ez * dz, g_forward, g_back, back_weight)
+    pb = _phase(ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
+    return ex, ey, ez, 2.0 * pa / (pa + pb), state
+
+
 @njit(cache=True, fastmath=True)
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, h, lo, hi, tau_p, perm, iperm, sp,
              sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, physical,
-             skyview, geo, below, has_ground, ground_far):
+             skyview, geo, below, has_ground, ground_far, stack):
     """(multiply scattered sun radiance per unit irradiance, multiply scattered sky radiance r, g, b, state)
-    along one camera ray (see the module docstring; the sky's only when ``physical``)."""
+    along one camera ray (see the module docstring; the sky's only when ``physical``). ``stack`` (rows >= 1,
+    8) holds the split copies waiting to be walked."""
     inv_h = 1.0 / h
     sx = sun_dir[0]
     sy = sun_dir[1]
     sz = sun_dir[2]
+    share = 1.0 / (SECOND_ORDER_SPLITS + 1)
     radiance = 0.0
     sky_r = 0.0
     sky_g = 0.0
     sky_b = 0.0
     weight = 1.0
-    for depth in range(MAX_DEPTH):
-        scaled = depth >= 2
+    depth = 0
+    waiting = 0
+    while True:
+        if weight == 0.0 or depth >= MAX_DEPTH:  # this walk ended: take up a waiting copy, if any
+            if waiting == 0:
+                break
+            waiting -= 1
+            ox, oy, oz = stack[waiting, 0], stack[waiting, 1], stack[waiting, 2]
+            dx, dy, dz = stack[waiting, 3], stack[waiting, 4], stack[waiting, 5]
+            weight = stack[waiting, 6]
+            depth = int(stack[waiting, 7])
+        scaled = depth >= DELTA_M_FROM
         t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
         t0 = max(t0, 0.0)
         t = -1.0
-        sigma = 0.0
         k = f if scaled else 1.0
         if t1 > t0:
-            t, sigma, state = _free_flight(ox, oy, oz, dx, dy, dz, t0, t1, density, scale * k, maj, k, brick, origin,
+            t, state = _free_flight(ox, oy, oz, dx, dy, dz, t0, t1, density, scale * k, maj, k, brick, origin,
                                            h, state)
         if t < 0.0:  # the path leaves the grid
             if physical and depth >= 1:
@@ -213,74 +277,100 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
                 sky_r += weight * er
                 sky_g += weight * eg
                 sky_b += weight * eb
-            break
+            weight = 0.0
+            continue
         ox += t * dx
         oy += t * dy
         oz += t * dz
         c = sx * dx + sy * dy + sz * dz
-        if depth >= 1:
-            ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, (oz - origin[2]) * inv_h - 0.5,
-                              (oy - origin[1]) * inv_h - 0.5, (ox - origin[0]) * inv_h - 0.5, sigma / k)
-            sun = math.exp(-f * ts)
-            if scaled:
-                weight *= albedo_s
-                radiance += weight * sun * ((1.0 - back_weight_s) * _hg(c, g_forward_s) + back_weight_s * _hg(c, g_back))
-                # roulette where the walk has little light left to find (deep inside, or a small weight)
-                if depth >= 4:
-                    q = min(1.0, 8.0 * weight * max(sun, 0.02))
-                    state, u = _uniform(state)
-                    if u >= q:
-                        break
-                    weight /= q
-            else:
-                weight *= albedo
-                radiance += weight * sun * ((1.0 - back_weight) * _hg(c, g_forward) + back_weight * _hg(c, g_back))
-        else:
+        if depth == 0:
             weight *= albedo
-        state, u1 = _uniform(state)
-        state, u2 = _uniform(state)
-        state, u3 = _uniform(state)
-        if scaled:
-            g = g_back if u1 < back_weight_s else g_forward_s
+            # the second order, estimated SECOND_ORDER_SPLITS more times from this vertex: its variance (the
+            # phase function's forward peak, where the next vertex falls) dominates views toward the sun
+            for _ in range(SECOND_ORDER_SPLITS):
+                ex, ey, ez, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
+                a0, a1 = box_interval(ox, oy, oz, ex, ey, ez, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+                a0 = max(a0, 0.0)
+                if a1 > a0:
+                    t2, state = _free_flight(ox, oy, oz, ex, ey, ez, a0, a1, density, scale, maj, 1.0, brick,
+                                                     origin, h, state)
+                    if t2 >= 0.0:
+                        ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h,
+                                          (oz + t2 * ez - origin[2]) * inv_h - 0.5,
+                                          (oy + t2 * ey - origin[1]) * inv_h - 0.5,
+                                          (ox + t2 * ex - origin[0]) * inv_h - 0.5)
+                        radiance += share * weight * w * albedo * math.exp(-f * ts) * _phase(
+                            ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
+            dx, dy, dz, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
+            weight *= w
+            depth = 1
+            continue
+        ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, (oz - origin[2]) * inv_h - 0.5,
+                          (oy - origin[1]) * inv_h - 0.5, (ox - origin[0]) * inv_h - 0.5)
+        sun = math.exp(-(f if depth >= DELTA_M_FROM - 1 else 1.0) * ts)
+        if not scaled:
+            weight *= albedo
+            radiance += (share if depth == 1 else 1.0) * weight * sun * _phase(c, g_forward, g_back, back_weight)
         else:
-            g = g_back if u1 < back_weight else g_forward
-        dx, dy, dz = _turn(dx, dy, dz, _hg_cos(g, u2), 2.0 * math.pi * u3)
+            weight *= albedo_s
+            radiance += weight * sun * _phase(c, g_forward_s, g_back, back_weight_s)
+            # weight window: the path weight times the light a walk from here can still find, ~ the diffuse light
+            # at the sun's optical depth ts, 1 / (1 + f ts / 2); roulette below 1/WINDOW, split above 2/WINDOW
+            q = WINDOW * weight / (1.0 + 0.5 * f * ts)
+            if q < 1.0:
+                state, u = _uniform(state)
+                if u >= q:
+                    weight = 0.0
+                    continue
+                weight /= q
+            elif q >= 2.0:
+                copies = min(int(q), MAX_SPLIT, stack.shape[0] - waiting + 1)  # a full stack stops splitting
+                weight /= copies
+                for _ in range(copies - 1):
+                    ex, ey, ez, state = _phase_direction(dx, dy, dz, g_forward_s, g_back, back_weight_s, state)
+                    stack[waiting, 0] = ox
+                    stack[waiting, 1] = oy
+                    stack[waiting, 2] = oz
+                    stack[waiting, 3] = ex
+                    stack[waiting, 4] = ey
+                    stack[waiting, 5] = ez
+                    stack[waiting, 6] = weight
+                    stack[waiting, 7] = depth + 1
+                    waiting += 1
+        if scaled:
+            dx, dy, dz, state = _phase_direction(dx, dy, dz, g_forward_s, g_back, back_weight_s, state)
+        else:
+            dx, dy, dz, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
+        depth += 1
     return radiance, sky_r, sky_g, sky_b, state
 
 
 @njit(cache=True, fastmath=True, parallel=True)
 def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back,
               back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right, true_up, tan_half,
-              width, height, block, samples, seed, occupied, out, physical, skyview, geo, below, has_ground,
-              ground_far, sky_out):
-    """Multiply scattered radiance per unit sun irradiance, float32 ``out`` (ceil(height / block),
-    ceil(width / block)): each cell averages ``samples`` paths through uniformly random points of its block of
-    ``block`` x ``block`` image pixels (clipped at the image's edge). Cells whose ``occupied`` flag is 0 (no
-    cloud along any of their rays) are 0. With ``physical``, ``sky_out`` (rows, cols, 3) receives the multiply
-    scattered sky and ground light (RGB radiance)."""
+              width, height, block, samples, seed, stream, sun_weight, out, physical, skyview, geo, below, has_ground,
+              ground_far):
+    """Sums over ``samples[r, q]`` paths per cell through uniformly random points of its block of ``block`` x
+    ``block`` image pixels (clipped at the image's edge), float64 ``out`` (rows, cols, 5): the multiply scattered
+    sun radiance per unit irradiance, the multiply scattered sky and ground light r, g, b (``physical`` only, else
+    0), and the squares of ``sun_weight`` x sun + the sky's mean (what the adaptive pass allocates by). Each cell
+    of each ``stream`` (pass) draws its own random numbers."""
     nz, ny, nx = density.shape
     lo = np.array([origin[0], origin[1], origin[2]])
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
     aspect = width / height
-    rows, cols = out.shape
+    rows, cols = samples.shape
     for r in prange(rows):
+        stack = np.empty((STACK, 8))
         for q in range(cols):
-            if occupied[r, q] == 0:
-                out[r, q] = 0.0
-                if physical:
-                    for c in range(3):
-                        sky_out[r, q, c] = 0.0
-                continue
+            for c in range(5):
+                out[r, q, c] = 0.0
             y0 = r * block
             x0 = q * block
             bh = min(block, height - y0)
             bw = min(block, width - x0)
-            state = _seed(seed, r, q)
-            acc = 0.0
-            acc_r = 0.0
-            acc_g = 0.0
-            acc_b = 0.0
-            for _ in range(samples):
+            state = _seed(seed, 2 * r + stream, q)
+            for _ in range(samples[r, q]):
                 state, u1 = _uniform(state)
                 state, u2 = _uniform(state)
                 yv = (1.0 - 2.0 * (y0 + u1 * bh) / height) * tan_half
@@ -292,13 +382,10 @@ def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun
                 radiance, er, eg, eb, state = _ms_path(
                     cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, brick,
                     origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight, f,
-                    albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far)
-                acc += radiance
-                acc_r += er
-                acc_g += eg
-                acc_b += eb
-            out[r, q] = np.float32(acc / samples)
-            if physical:
-                sky_out[r, q, 0] = np.float32(acc_r / samples)
-                sky_out[r, q, 1] = np.float32(acc_g / samples)
-                sky_out[r, q, 2] = np.float32(acc_b / samples)
+                    albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack)
+                v = sun_weight * radiance + (er + eg + eb) / 3.0
+                out[r, q, 0] += radiance
+                out[r, q, 1] += er
+                out[r, q, 2] += eg
+                out[r, q, 3] += eb
+                out[r, q, 4] += v * v
