@@ -513,16 +513,17 @@ def test_delta_m_scaling_keeps_absorption_and_transport_extinction():
     """Similarity relations of the delta-M-scaled medium: absorption f (1 - albedo*) = 1 - albedo and transport
     extinction f (1 - albedo* g*) = 1 - albedo g, with g the phase function's mean cosine; the scaled forward
     lobe keeps its first moment outside the delta peak."""
-    from cumuliform.render.scatter import delta_m
+    from cumuliform.render.scatter import DELTA_FRACTION, delta_m
 
     albedo, gf, gb, w = 0.99, 0.8, -0.3, 0.2
     f, a_s, gf_s, w_s = delta_m(albedo, gf, gb, w)
     g = (1 - w) * gf + w * gb
     g_s = (1 - w_s) * gf_s + w_s * gb
+    peak = DELTA_FRACTION * gf * gf
     assert f * (1 - a_s) == pytest.approx(1 - albedo)
     assert f * (1 - a_s * g_s) == pytest.approx(1 - albedo * g)
-    assert gf * gf + (1 - gf * gf) * gf_s == pytest.approx(gf)
-    assert 0 < w_s < 1 and abs(g_s) < 0.2  # a nearly isotropic phase function: where the variance goes down
+    assert peak + (1 - peak) * gf_s == pytest.approx(gf)
+    assert 0 < w_s < 1 and 0 < g_s < g and gf_s < gf  # a less peaked phase function: where the variance goes down
 
 
 def test_brick_majorant_bounds_every_trilinear_sample_in_its_brick():

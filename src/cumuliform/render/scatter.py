@@ -14,11 +14,12 @@ Estimator, per camera path (backward from the camera, sun only):
   the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
   higher ones). Scatters on with the true phase function.
 * vertices >= 2: a random walk in the delta-M-scaled medium: the forward lobe HG(g_f) is split into a fraction
-  ``g_f^2`` of unscattered light and a lobe HG((g_f - g_f^2) / (1 - g_f^2)) (Wiscombe's delta-M, truncated at the
-  second moment, applied to the forward lobe only), so extinction becomes ``f sigma_t`` with
-  ``f = 1 - (1 - w) g_f^2 albedo``, the albedo ``albedo (1 - (1 - w) g_f^2) / f``; next-event estimation with the
-  scaled phase function through ``exp(-f tau_sun)``. Higher orders forget the forward peak's detail; what the
-  scaling buys is a phase function with a 10x lower peak, which is where an exact estimator's variance comes from.
+  ``c g_f^2`` of unscattered light and a lobe HG((g_f - c g_f^2) / (1 - c g_f^2)) (Wiscombe's delta-M, applied to
+  the forward lobe only and to a share ``c = DELTA_FRACTION`` of its peak), so extinction becomes ``f sigma_t``
+  with ``f = 1 - (1 - w) c g_f^2 albedo``, the albedo ``albedo (1 - (1 - w) c g_f^2) / f``; next-event estimation
+  with the scaled phase function through ``exp(-f tau_sun)``. Higher orders forget part of the forward peak's
+  detail; what the scaling buys is a phase function with a 3x lower peak, which is where an exact estimator's
+  variance comes from.
   A weight window keeps the path weight times the light still to be found near ``1 / WINDOW``: Russian roulette
   below it, splitting above it (the copies wait on a small stack).
 
@@ -59,6 +60,12 @@ SECOND_ORDER_SPLITS = 1
 """Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
 second-order variance for 10-25 % more time)."""
 
+DELTA_FRACTION = 0.5
+"""The share of delta-M's forward peak (g_forward^2) taken out of the forward lobe: with all of it the scaled walk
+was 3-4 % too bright toward the sun on the primitive and 17 % on fig6 (its one-pixel rims; the exact estimator
+within 1 % of Mitsuba's there); with half, every view's mean is within 3 % of Mitsuba's, at 1.2-2x the
+variance of the full scaling (docs/rendering.md section 4.1; 0.7 left fig6 from below 6-7 % too bright)."""
+
 DELTA_M_FROM = 2
 """The first vertex of the delta-M-scaled walk (docs/rendering.md section 4.1; 3 made the views 4-11 % too bright:
 the last exact vertex samples the true phase function's forward peak, which the scaled medium counts again)."""
@@ -75,8 +82,9 @@ STACK = 64
 
 def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) -> tuple[float, float, float, float]:
     """(f, albedo*, g_forward*, back_weight*) of the delta-M-scaled medium: the forward lobe loses a fraction
-    g_forward^2 into its delta peak; extinction scales by f, the back lobe keeps its shape and gains weight."""
-    peak = g_forward * g_forward
+    DELTA_FRACTION x g_forward^2 into a delta peak (its first moment kept); extinction scales by f, the back lobe
+    keeps its shape and gains weight."""
+    peak = DELTA_FRACTION * g_forward * g_forward
     lost = (1.0 - back_weight) * peak
     f = 1.0 - lost * albedo
     g_star = (g_forward - peak) / (1.0 - peak) if peak < 1.0 else 0.0
