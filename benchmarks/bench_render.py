@@ -28,6 +28,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numba
 import numpy as np
@@ -118,30 +119,29 @@ def reference_halves(cache: Path, scene: str, view: str, density: np.ndarray, gr
     """Mitsuba's two halves (seeds 1, 2) of ``spp`` samples each, from the cache or rendered and cached."""
     from cumuliform.render.mitsuba_reference import render_mitsuba
 
-    halves = []
-    for seed in (1, 2):
-        path = cache / f"{scene}_{view}_{camera.width}x{camera.height}_spp{spp}_d{MAX_DEPTH}_s{seed}.npy"
-        if not path.exists():
-            cache.mkdir(parents=True, exist_ok=True)
-            image = render_mitsuba(density, grid, camera, sun, RenderSettings(), max_depth=MAX_DEPTH, spp=spp,
-                                   seed=seed, variant=variant, rr_depth=MAX_DEPTH)
-            np.save(path, image)
-        halves.append(np.load(path))
-    return halves[0], halves[1]
+    return _cached_halves(cache / f"{scene}_{view}_{camera.width}x{camera.height}_spp{spp}_d{MAX_DEPTH}", lambda seed:
+                          render_mitsuba(density, grid, camera, sun, RenderSettings(), max_depth=MAX_DEPTH, spp=spp,
+                                         seed=seed, variant=variant, rr_depth=MAX_DEPTH))
 
 
 def exact_halves(cache: Path, scene: str, view: str, density: np.ndarray, grid: GridSpec, camera: Camera,
                  sun: Sun) -> tuple[np.ndarray, np.ndarray]:
     """cumuliform's own exact path tracer (no delta-M, 1,024 unfiltered paths per pixel, a 4 x 4 march), two
     halves (seeds 1, 2): a second reference, tens of seconds a half where Mitsuba needs minutes to an hour."""
+    return _cached_halves(cache / f"{scene}_{view}_{camera.width}x{camera.height}_exact1024", lambda seed: render(
+        density, grid, camera, sun, None, None, settings=RenderSettings(
+            ms_delta_m=False, ms_samples=1024, ms_paths=10**9, ms_filter=0.0, antialias=False, supersample=4,
+            seed=seed)))
+
+
+def _cached_halves(stem: Path, half: Callable[[int], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``half(seed)`` for seeds 1 and 2, each cached as ``{stem}_s{seed}.npy`` (rendered once)."""
     halves = []
     for seed in (1, 2):
-        path = cache / f"{scene}_{view}_{camera.width}x{camera.height}_exact1024_s{seed}.npy"
+        path = stem.parent / f"{stem.name}_s{seed}.npy"
         if not path.exists():
-            cache.mkdir(parents=True, exist_ok=True)
-            settings = RenderSettings(ms_delta_m=False, ms_samples=1024, ms_paths=10**9, ms_filter=0.0,
-                                      antialias=False, supersample=4, seed=seed)
-            np.save(path, render(density, grid, camera, sun, None, None, settings=settings))
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, half(seed))
         halves.append(np.load(path))
     return halves[0], halves[1]
 
@@ -173,17 +173,19 @@ def accuracy(args, variant: str) -> list[dict]:
             row = {"scene": scene, "view": view, "size": [camera.width, camera.height],
                    "reference_spp": 2 * spp, "cloud_pixels": int(mask.sum())}
             exact = exact_halves(Path(args.cache), scene, view, density, grid, camera, sun)
+            images = {}
             for label, settings in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves"))):
                 render(density, grid, camera.with_size(8, 8), sun, None, None, settings=settings)
                 seconds, image = best_of(args.repeat, lambda: render(density, grid, camera, sun, None, None,
                                                                      settings=settings))
+                images[label] = image
                 error = cloud_error(image, halves, mask)
                 row[label] = {"seconds": round(seconds, 3)} | {k: round(v, 4) for k, v in error.items()}
                 row[label]["against_exact"] = {k: round(v, 4) for k, v in cloud_error(image, exact, mask).items()
                                                if k in ("mean_ratio", "corrected", "noise")}
             if args.pictures:
                 side_by_side(Path(args.pictures) / f"ms_vs_mitsuba_{scene}_{view}.png", view, halves,
-                             f"Mitsuba 2x{spp}", density, grid, camera, sun)
+                             f"Mitsuba 2x{spp}", images["path"], images["octaves"])
             if args.equal_error:
                 row["mitsuba"] = equal_error(density, grid, camera, sun, halves, mask, spp, variant,
                                              row["path"], render_mitsuba)
@@ -192,17 +194,16 @@ def accuracy(args, variant: str) -> list[dict]:
     return rows
 
 
-def side_by_side(path: Path, view: str, halves: tuple[np.ndarray, np.ndarray], label: str, density: np.ndarray,
-                 grid: GridSpec, camera: Camera, sun: Sun) -> None:
+def side_by_side(path: Path, view: str, halves: tuple[np.ndarray, np.ndarray], label: str, default: np.ndarray,
+                 octaves: np.ndarray) -> None:
     """The reference, the default shading and the octaves next to each other (exposure 4, enlarged 2x)."""
     from PIL import Image, ImageDraw
 
     from cumuliform.render import tonemap
 
-    images = (0.5 * (halves[0] + halves[1]), render(density, grid, camera, sun, None, None),
-              render(density, grid, camera, sun, None, None, settings=RenderSettings(ms_model="octaves")))
-    tiles = [Image.fromarray(tonemap(x, 4.0)).resize((2 * camera.width, 2 * camera.height), Image.NEAREST)
-             for x in images]
+    height, width = default.shape[:2]
+    tiles = [Image.fromarray(tonemap(x, 4.0)).resize((2 * width, 2 * height), Image.NEAREST)
+             for x in (0.5 * (halves[0] + halves[1]), default, octaves)]
     width, height = tiles[0].size
     canvas = Image.new("RGB", (3 * width + 20, height + 14), (30, 30, 30))
     draw = ImageDraw.Draw(canvas)

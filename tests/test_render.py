@@ -162,8 +162,18 @@ def test_oblique_sweep_matches_the_march(direction):
         assert diff.mean() < mean
 
 
+def marched_depth(d, k, h, u, direction, steps):
+    """Optical depth from voxel-centre coordinates u (x, y, z) along ``direction`` to the grid's box, by a NumPy
+    midpoint march of ``steps`` steps through the trilinear field (the tests' reference)."""
+    nz, ny, nx = d.shape
+    _, t1 = kernels.box_interval(u[0], u[1], u[2], direction[0], direction[1], direction[2], -0.5, -0.5, -0.5,
+                                 nx - 0.5, ny - 0.5, nz - 0.5)
+    ts = (np.arange(steps) + 0.5) * t1 / steps
+    return k * h * float(trilinear(d, u + ts[:, None] * direction[None, :]).sum()) * t1 / steps
+
+
 def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
-    """The render kernel's optical depth toward the sun at arbitrary points (next sweep plane + segment) against
+    """The render kernel's optical depth toward the sun at arbitrary points (a short march, then the sweep) against
     a fine march from the same points: transmittance within 0.03, 0.003 on average."""
     d = blobs(centres=SMOOTH)
     h, k = 20.0, 100.0
@@ -174,16 +184,8 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
     errors = []
     for _ in range(300):
         uz, uy, ux = rng.uniform(0, nz - 1), rng.uniform(0, ny - 1), rng.uniform(0, nx - 1)
-        k0, k1, fz = kernels._axis(uz, nz)
-        j0, j1, fy = kernels._axis(uy, ny)
-        i0, i1, fx = kernels._axis(ux, nx)
-        sigma = k * kernels._trilinear(d, k0, k1, fz, j0, j1, fy, i0, i1, fx)
         got = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux)
-        t0, t1 = kernels.box_interval(ux, uy, uz, direction[0], direction[1], direction[2], -0.5, -0.5, -0.5,
-                                      nx - 0.5, ny - 0.5, nz - 0.5)
-        ts = (np.arange(4000) + 0.5) * t1 / 4000
-        points = np.array([ux, uy, uz]) + ts[:, None] * direction[None, :]
-        want = k * h * float(trilinear(d, points).sum()) * t1 / 4000
+        want = marched_depth(d, k, h, np.array([ux, uy, uz]), direction, 4000)
         errors.append(abs(math.exp(-got) - math.exp(-want)))
     assert max(errors) < 0.03 and np.mean(errors) < 0.003
 
@@ -213,10 +215,7 @@ def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
         if sigma <= 0.0:
             continue
         got.append(kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux))
-        _, t1 = kernels.box_interval(ux, uy, uz, direction[0], direction[1], direction[2], -0.5, -0.5, -0.5,
-                                     nx - 0.5, ny - 0.5, nz - 0.5)
-        ts = (np.arange(2000) + 0.5) * t1 / 2000
-        want.append(k * h * float(trilinear(d, np.array([ux, uy, uz]) + ts[:, None] * direction).sum()) * t1 / 2000)
+        want.append(marched_depth(d, k, h, np.array([ux, uy, uz]), direction, 2000))
         weight.append(sigma)
     got, want, weight = map(np.array, (got, want, weight))
     assert len(weight) > 400 and np.median(want) > 5.0

@@ -214,10 +214,7 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
                     i0, i1, fx = _axis(q2, n2)
                     tp = _cubic_plane(tau, prev, q1, q2)
                     sp = scale * _bilinear_plane(density, prev, j0, j1, fy, i0, i1, fx)
-                    mk0, mk1, mfz = _axis(k + 0.5 * step, n0)
-                    mj0, mj1, mfy = _axis(j + 0.5 * o1, n1)
-                    mi0, mi1, mfx = _axis(i + 0.5 * o2, n2)
-                    mid = scale * _trilinear(density, mk0, mk1, mfz, mj0, mj1, mfy, mi0, mi1, mfx)
+                    mid = _sigma_at(density, scale, k + 0.5 * step, j + 0.5 * o1, i + 0.5 * o2)
                     tau[k, j, i] = tp + length / 6.0 * (here + 4.0 * mid + sp)
     return tau
 
@@ -353,20 +350,13 @@ def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
         xm = x + 0.5 * NEAR_STEP * dx
         if not (-0.5 <= zm <= nz - 0.5 and -0.5 <= ym <= ny - 0.5 and -0.5 <= xm <= nx - 0.5):
             return tau + _to_box_face(density, scale, h, z, y, x, dz, dy, dx)
-        k0, k1, fz = _axis(zm, nz)
-        j0, j1, fy = _axis(ym, ny)
-        i0, i1, fx = _axis(xm, nx)
-        tau += scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx) * NEAR_STEP * h
+        tau += _sigma_at(density, scale, zm, ym, xm) * NEAR_STEP * h
         z += NEAR_STEP * dz
         y += NEAR_STEP * dy
         x += NEAR_STEP * dx
         if tau > NEAR_CUTOFF:
             return tau
-    k0, k1, fz = _axis(z, nz)
-    j0, j1, fy = _axis(y, ny)
-    i0, i1, fx = _axis(x, nx)
-    return tau + _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, z, y, x,
-                                 scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx))
+    return tau + _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, z, y, x)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -374,30 +364,24 @@ def _to_box_face(density, scale, h, z, y, x, dz, dy, dx):
     """Optical depth from (z, y, x) to the grid's box face along d, its extinction taken constant (the last
     fraction of a step before the face)."""
     nz, ny, nx = density.shape
-    t = 1e30
-    if dz > 1e-12:
-        t = min(t, (nz - 0.5 - z) / dz)
-    elif dz < -1e-12:
-        t = min(t, (-0.5 - z) / dz)
-    if dy > 1e-12:
-        t = min(t, (ny - 0.5 - y) / dy)
-    elif dy < -1e-12:
-        t = min(t, (-0.5 - y) / dy)
-    if dx > 1e-12:
-        t = min(t, (nx - 0.5 - x) / dx)
-    elif dx < -1e-12:
-        t = min(t, (-0.5 - x) / dx)
-    t = max(t, 0.0)
+    t = max(box_interval(x, y, z, dx, dy, dz, -0.5, -0.5, -0.5, nx - 0.5, ny - 0.5, nz - 0.5)[1], 0.0)
+    return _sigma_at(density, scale, z, y, x) * t * h
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _sigma_at(density, scale, z, y, x):
+    """Extinction (1/m) of the trilinear field at voxel-centre coordinates (z, y, x)."""
+    nz, ny, nx = density.shape
     k0, k1, fz = _axis(z, nz)
     j0, j1, fy = _axis(y, ny)
     i0, i1, fx = _axis(x, nx)
-    return scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx) * t * h
+    return scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
 
 
 @njit(cache=True, fastmath=True)
-def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma_here):
-    """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order) and
-    extinction ``sigma_here`` (1/m) there; ``h`` is the voxel edge (m).
+def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
+    """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order); ``h``
+    is the voxel edge (m).
 
     ``tau_p`` is the sweep's result in its own layout (axis 0 = the sun's dominant axis): ``tau_p``'s axis m is the
     density's axis ``perm[m]`` (``iperm`` is the inverse), and ``sp`` the sun direction in ``tau_p``'s axis
@@ -406,6 +390,7 @@ def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma
     rule. Interpolating the optical depth trilinearly instead would overestimate it at lit surfaces (it is convex
     along the ray): 2.5 % too dark a single-scattering image of the validation cloud."""
     n0, n1, n2 = tau_p.shape
+    sigma_here = _sigma_at(density, scale, uz, uy, ux)
     v0 = _pick(perm[0], uz, uy, ux)
     v1 = _pick(perm[1], uz, uy, ux)
     v2 = _pick(perm[2], uz, uy, ux)
@@ -437,15 +422,11 @@ def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux, sigma
         return sigma_here * h * max(f, 0.0) * t
     tq = _cubic_plane(tau_p, plane, q1, q2)
     fplane = float(plane)
-    nz, ny, nx = density.shape
-    k0, k1, fz = _axis(_pick(iperm[0], fplane, q1, q2), nz)
-    j0, j1, fy = _axis(_pick(iperm[1], fplane, q1, q2), ny)
-    i0, i1, fx = _axis(_pick(iperm[2], fplane, q1, q2), nx)
-    sq = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
-    k0, k1, fz = _axis(uz + 0.5 * (_pick(iperm[0], fplane, q1, q2) - uz), nz)
-    j0, j1, fy = _axis(uy + 0.5 * (_pick(iperm[1], fplane, q1, q2) - uy), ny)
-    i0, i1, fx = _axis(ux + 0.5 * (_pick(iperm[2], fplane, q1, q2) - ux), nx)
-    sm = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+    pz = _pick(iperm[0], fplane, q1, q2)  # the point on the plane, in array order
+    py = _pick(iperm[1], fplane, q1, q2)
+    px = _pick(iperm[2], fplane, q1, q2)
+    sq = _sigma_at(density, scale, pz, py, px)
+    sm = _sigma_at(density, scale, uz + 0.5 * (pz - uz), uy + 0.5 * (py - uy), ux + 0.5 * (px - ux))
     return tq + h * t / 6.0 * (sigma_here + 4.0 * sm + sq)
 
 

@@ -553,16 +553,16 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
         f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
     maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
     forward, right, true_up = camera.basis()
-    sums = np.zeros((rows, cols, 5))
 
     def trace(samples: np.ndarray, stream: int) -> np.ndarray:
+        sums = np.empty((rows, cols, 5))
         scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
                           settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
                           back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
                           math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
                           settings.seed, stream, sun_weight, sums, env.physical, env.skyview, env.geo, below,
                           has_ground, env.ground_far)
-        return sums.copy()
+        return sums
 
     pilot_n, adaptive_n = _ms_allocation(occupied, settings)
     pilot = trace(pilot_n, 0)
@@ -587,12 +587,11 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
         else:
             guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
         # the cells' value per unit opacity and the variance of its estimate (pooled over 3 x 3 cells)
-        value = sun_weight * total[..., 0] + total[..., 1:4].sum(axis=2) / 3.0
         count = n[..., 0].astype(np.float64)
-        var_mean = np.maximum(total[..., 4] / count - (value / count) ** 2, 0.0) / count
-        pooled = _box3(var_mean) / np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
+        mean, var = _path_moments(total, count, sun_weight)
+        pooled = _box3(var / count) / np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
         safe = np.maximum(cell_alpha, 1e-6)
-        per_alpha = [_bilateral(c, cell_alpha, guide, settings.ms_filter, value / count / safe, pooled / safe**2)
+        per_alpha = [_bilateral(c, cell_alpha, guide, settings.ms_filter, mean / safe, pooled / safe**2)
                      for c in channels]
     else:
         per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
@@ -626,18 +625,24 @@ def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_w
     share, and none takes more than 16 times it."""
     if budget <= 0:
         return np.zeros_like(pilot_n)
-    n = np.maximum(pilot_n, 1).astype(np.float64)
-    value = sun_weight * pilot[..., 0] + pilot[..., 1:4].sum(axis=2) / 3.0
-    var = np.maximum(pilot[..., 4] / n - (value / n) ** 2, 0.0) * (pilot_n > 0)
-    pooled = _box3(var * n) / np.maximum(_box3(n * (pilot_n > 0)), 1.0)
-    sigma = np.sqrt(pooled) * (pilot_n > 0)
     occupied = pilot_n > 0
+    n = np.maximum(pilot_n, 1).astype(np.float64)
+    var = _path_moments(pilot, n, sun_weight)[1] * occupied
+    pooled = _box3(var * n) / np.maximum(_box3(n * occupied), 1.0)
+    sigma = np.sqrt(pooled) * occupied
     if not sigma.any():
         share = occupied.astype(np.float64)
     else:
         mean_sigma = float(sigma[occupied].mean())
         share = np.clip(sigma, 0.1 * mean_sigma, 16.0 * mean_sigma) * occupied
     return np.rint(budget * share / share.sum()).astype(np.int32)
+
+
+def _path_moments(sums: np.ndarray, count: np.ndarray, sun_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, variance) per path of each cell's ``sun_weight`` x sun + sky mean, from ``scatter.ms_kernel``'s
+    sums over ``count`` paths."""
+    mean = (sun_weight * sums[..., 0] + sums[..., 1:4].sum(axis=2) / 3.0) / count
+    return mean, np.maximum(sums[..., 4] / count - mean**2, 0.0)
 
 
 def _box3(a: np.ndarray) -> np.ndarray:

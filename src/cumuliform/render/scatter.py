@@ -156,12 +156,14 @@ def _turn(dx, dy, dz, c, phi):
 
 
 @njit(cache=True, fastmath=True)
-def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scale, brick, origin, h, state):
-    """Delta tracking from t to t_end against the brick majorants (times ``maj_scale``): (t of the collision, or
-    -1 if the ray leaves, state)."""
+def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, maj_scale, brick, origin, h, state):
+    """Delta tracking from o along d through the grid's box [lo, hi] against the brick majorants (times
+    ``maj_scale``): (t of the collision, or -1 if the ray leaves the box first, state)."""
     nz, ny, nx = density.shape
     mz, my, mx = maj.shape
     inv_h = 1.0 / h
+    t, t_end = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+    t = max(t, 0.0)
     while t < t_end:
         ux = (ox + t * dx - origin[0]) * inv_h - 0.5
         uy = (oy + t * dy - origin[1]) * inv_h - 0.5
@@ -188,6 +190,14 @@ def _free_flight(ox, oy, oz, dx, dy, dz, t, t_end, density, scale, maj, maj_scal
             if u * m < sigma:
                 return t, state
     return -1.0, state
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _sun_depth(x, y, z, tau_p, perm, iperm, sp, density, scale, origin, h):
+    """The sun's optical depth from world point (x, y, z) (``kernels.sun_depth_at``, the march's)."""
+    inv_h = 1.0 / h
+    return sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, (z - origin[2]) * inv_h - 0.5,
+                        (y - origin[1]) * inv_h - 0.5, (x - origin[0]) * inv_h - 0.5)
 
 
 @njit(cache=True, fastmath=True)
@@ -249,7 +259,6 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
     """(multiply scattered sun radiance per unit irradiance, multiply scattered sky radiance r, g, b, state)
     along one camera ray (see the module docstring; the sky's only when ``physical``). ``stack`` (rows >= 1,
     8) holds the split copies waiting to be walked."""
-    inv_h = 1.0 / h
     sx = sun_dir[0]
     sy = sun_dir[1]
     sz = sun_dir[2]
@@ -271,13 +280,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
             weight = stack[waiting, 6]
             depth = int(stack[waiting, 7])
         scaled = depth >= DELTA_M_FROM
-        t0, t1 = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
-        t0 = max(t0, 0.0)
-        t = -1.0
         k = f if scaled else 1.0
-        if t1 > t0:
-            t, state = _free_flight(ox, oy, oz, dx, dy, dz, t0, t1, density, scale * k, maj, k, brick, origin,
-                                           h, state)
+        t, state = _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, k, brick, origin, h, state)
         if t < 0.0:  # the path leaves the grid
             if physical and depth >= 1:
                 er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
@@ -297,24 +301,18 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
             # phase function's forward peak, where the next vertex falls) dominates views toward the sun
             for _ in range(SECOND_ORDER_SPLITS):
                 ex, ey, ez, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
-                a0, a1 = box_interval(ox, oy, oz, ex, ey, ez, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
-                a0 = max(a0, 0.0)
-                if a1 > a0:
-                    t2, state = _free_flight(ox, oy, oz, ex, ey, ez, a0, a1, density, scale, maj, 1.0, brick,
-                                                     origin, h, state)
-                    if t2 >= 0.0:
-                        ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h,
-                                          (oz + t2 * ez - origin[2]) * inv_h - 0.5,
-                                          (oy + t2 * ey - origin[1]) * inv_h - 0.5,
-                                          (ox + t2 * ex - origin[0]) * inv_h - 0.5)
-                        radiance += share * weight * w * albedo * math.exp(-f * ts) * _phase(
-                            ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
+                t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, 1.0, brick, origin, h,
+                                         state)
+                if t2 >= 0.0:
+                    ts = _sun_depth(ox + t2 * ex, oy + t2 * ey, oz + t2 * ez, tau_p, perm, iperm, sp, density, scale,
+                                    origin, h)
+                    radiance += share * weight * w * albedo * math.exp(-f * ts) * _phase(
+                        ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
             dx, dy, dz, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
             weight *= w
             depth = 1
             continue
-        ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, (oz - origin[2]) * inv_h - 0.5,
-                          (oy - origin[1]) * inv_h - 0.5, (ox - origin[0]) * inv_h - 0.5)
+        ts = _sun_depth(ox, oy, oz, tau_p, perm, iperm, sp, density, scale, origin, h)
         sun = math.exp(-(f if depth >= DELTA_M_FROM - 1 else 1.0) * ts)
         if not scaled:
             weight *= albedo
