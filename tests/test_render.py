@@ -500,12 +500,58 @@ def test_antialiasing_approaches_4x4_supersampling_at_half_a_ray_more():
     fine = render(*args, settings=octaves.replace(supersample=4))
     assert relative_rmse(one, fine) > 0.08
     assert relative_rmse(default, fine) < 0.065
-    refined = _edge_pixels(one, octaves.antialias_budget, ANTIALIAS_SUPERSAMPLE)
+    refined = _edge_pixels(one, octaves.antialias_budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance)
     assert 0 < refined.size * ANTIALIAS_SUPERSAMPLE**2 <= 0.5 * camera.width * camera.height
     # path-traced multiple scattering does not change the comparison: both images share its cells and streams
     path_default = render(*args)
     path_fine = render(*args, settings=RenderSettings(supersample=4))
     assert relative_rmse(path_default, path_fine) < 0.07
+
+
+def test_antialiasing_takes_the_fewest_pixels_that_leave_the_contrast_within_tolerance():
+    """The pixels left unrefined have a neighbour contrast whose RMS is within the tolerance of the image's mean,
+    and one pixel fewer would not be; tolerance 0 takes the whole budget of the pixels with any contrast."""
+    from cumuliform.render.renderer import _edge_pixels
+
+    rng = np.random.default_rng(5)
+    image = np.ones((60, 80, 3))
+    image[:, 40:] += 0.5  # a vertical edge
+    image += rng.gamma(0.3, 0.05, size=image.shape)  # texture of every strength
+    lum = image.sum(axis=2)
+    padded = np.pad(lum, 1, mode="edge")
+    contrast = np.max([np.abs(padded[1 + dy:61 + dy, 1 + dx:81 + dx] - lum)
+                       for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0).reshape(-1)
+    for tolerance in (0.005, 0.02, 0.05):
+        chosen = _edge_pixels(image, 8.0, 2, tolerance)
+        left = np.ones(contrast.size, dtype=bool)
+        left[chosen] = False
+        assert np.sqrt(np.mean(np.where(left, contrast, 0.0) ** 2)) <= tolerance * lum.mean()
+        weakest = chosen[np.argmin(contrast[chosen])]
+        left[weakest] = True
+        assert np.sqrt(np.mean(np.where(left, contrast, 0.0) ** 2)) > tolerance * lum.mean()
+    assert _edge_pixels(image, 0.5, 2, 0.0).size == int(0.5 * image.shape[0] * image.shape[1] / 4)
+    assert _edge_pixels(np.zeros((8, 8, 3)), 0.5, 2, 0.02).size == 0  # nothing to refine in a flat image
+
+
+def test_antialiasing_spends_less_where_pixels_are_small_against_the_clouds():
+    """On a field of thin clouds at 960 x 540 the tolerance leaves part of the budget unspent (fig5 at 1280 x 720:
+    0.8 % of the pixels instead of 12.5 %) and the image is as close to 3 x 3 supersampling as with the whole
+    budget (within 1.2x of its error, and under 1 %)."""
+    from cumuliform.testing import synthetic_cumulus_field
+    from cumuliform.render.renderer import ANTIALIAS_SUPERSAMPLE, _edge_pixels
+
+    d, grid = synthetic_cumulus_field(shape=(32, 64, 64), voxel_size=100.0, clouds=10, seed=2)
+    d = 0.1 * d  # a voxel about one optical depth: the march's lattice adds no contrast of its own
+    camera = Camera.view(grid, "side", 960, 540, density=d)
+    args = (d, grid, camera, Sun(), Sky(), Ground())
+    octaves = RenderSettings(ms_model="octaves")
+    one = render(*args, settings=octaves.replace(antialias=False))
+    refined = _edge_pixels(one, octaves.antialias_budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance)
+    assert 0 < refined.size < 0.9 * int(octaves.antialias_budget * 960 * 540 / ANTIALIAS_SUPERSAMPLE**2)
+    fine = render(*args, settings=octaves.replace(supersample=3))
+    default = relative_rmse(render(*args, settings=octaves), fine)
+    whole_budget = relative_rmse(render(*args, settings=octaves.replace(antialias_tolerance=0.0)), fine)
+    assert default < min(1.2 * whole_budget, 0.01)
 
 
 def test_delta_m_scaling_keeps_absorption_and_transport_extinction():

@@ -137,6 +137,10 @@ class RenderSettings:
     supersampling of silhouettes and shadow edges)."""
     antialias_budget: float = 0.5
     """Extra rays of ``antialias``, as a fraction of one ray per pixel (0..8): 0.5 costs at most 1.5x."""
+    antialias_tolerance: float = 0.02
+    """``antialias`` stops once the pixels it leaves have a neighbour contrast whose RMS is at most this fraction
+    of the image's mean radiance (0..1; 0: the whole budget). fig5 at 160 x 90 takes the whole budget, at
+    1280 x 720 about 3 % of its pixels (docs/rendering.md section 4)."""
     jitter: bool = True
     """Offset each pixel's step lattice by a hashed random fraction of a step (no banding; deterministic)."""
     seed: int = 0
@@ -176,6 +180,7 @@ class RenderSettings:
             raise ValueError(f"settings.antialias must be a bool, got {self.antialias!r}")
         s(self, "antialias", bool(self.antialias))
         s(self, "antialias_budget", as_real("settings.antialias_budget", self.antialias_budget, 0.0, 8.0))
+        s(self, "antialias_tolerance", as_real("settings.antialias_tolerance", self.antialias_tolerance, 0.0, 1.0))
         if not isinstance(self.jitter, (bool, np.bool_)):
             raise ValueError(f"settings.jitter must be a bool, got {self.jitter!r}")
         s(self, "jitter", bool(self.jitter))
@@ -453,7 +458,8 @@ def render(
 
         march(np.arange(camera.width * camera.height, dtype=np.int64), settings.supersample)
         if shading == "physical" and settings.antialias and settings.supersample == 1:
-            edges = _edge_pixels(out, settings.antialias_budget, ANTIALIAS_SUPERSAMPLE)
+            edges = _edge_pixels(out, settings.antialias_budget, ANTIALIAS_SUPERSAMPLE,
+                                  settings.antialias_tolerance)
             if edges.size:
                 march(edges, ANTIALIAS_SUPERSAMPLE)
         if path_traced:
@@ -506,11 +512,13 @@ def _add_sun_disk(out: np.ndarray, alpha: np.ndarray, camera: Camera, sky: SkyVi
     out[r0:r1, c0:c1] += (1.0 - alpha[r0:r1, c0:c1, None]) * disk
 
 
-def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
+def _edge_pixels(image: np.ndarray, budget: float, n: int, tolerance: float) -> np.ndarray:
     """Flat indices of the pixels to march again with n x n rays: those whose radiance differs most from a
-    neighbour's (the largest absolute difference over the 8 neighbours, summed over the channels), at most
-    ``budget * pixels / n^2`` of them, and only those above 1 % of the image's brightest radiance (a smooth image
-    costs nothing extra). Ties keep the lower index, so the choice does not depend on anything but the image."""
+    neighbour's (the contrast: the largest absolute difference over the 8 neighbours, summed over the channels),
+    at most ``budget * pixels / n^2`` of them, and no more than it takes for the pixels left to have a contrast
+    whose RMS is at most ``tolerance`` times the image's mean radiance (aliasing scales with the contrast, so a
+    smooth image, or one whose pixels are small against its clouds, costs little extra). Ties keep the lower
+    index, so the choice does not depend on anything but the image."""
     lum = image.sum(axis=2, dtype=np.float64)
     padded = np.pad(lum, 1, mode="edge")
     h, w = lum.shape
@@ -521,11 +529,12 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int) -> np.ndarray:
                 np.maximum(contrast, np.abs(padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] - lum), out=contrast)
     flat = contrast.reshape(-1)
     limit = int(budget * flat.size / (n * n))
-    candidates = np.flatnonzero(flat > 0.01 * max(float(lum.max()), 1e-30))
-    if limit <= 0 or candidates.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    order = np.argsort(-flat[candidates], kind="stable")[:limit]
-    return np.sort(candidates[order]).astype(np.int64)
+    order = np.argsort(-flat, kind="stable")
+    # left[k]: the contrast's sum of squares over the pixels not among the first k
+    left = np.concatenate([np.cumsum((flat[order] ** 2)[::-1])[::-1], [0.0]])
+    allowed = (tolerance * float(lum.mean())) ** 2 * flat.size
+    count = min(limit, int(np.argmax(left <= allowed)))
+    return np.sort(order[:count]).astype(np.int64)
 
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
