@@ -483,13 +483,12 @@ def test_columns_equal_the_vertical_sweep():
     np.testing.assert_allclose(col, 100.0 * 20.0 * d.sum(axis=0), rtol=1e-5, atol=1e-5)  # trapezoids + half ends
 
 
-def test_antialiasing_approaches_4x4_supersampling_at_half_a_ray_more():
+def test_antialiasing_approaches_4x4_supersampling_within_its_budget():
     """Adaptive supersampling at 160 x 90 on a field of small clouds (the renderer's synthetic field, 64 x 64 x 32
-    voxels of 100 m: clouds a few pixels across, every cloud pixel an edge): one ray per pixel is 8.6 % (relative
-    RMSE) from a 4 x 4 supersampled image, the default 5.9 %, for at most 0.5 extra rays per pixel. (fig5's last
-    step at 160 x 90: 7.4 % and 4.3 %, benchmarks/RESULTS.md.)"""
+    voxels of 100 m: clouds a few pixels across, every cloud pixel an edge): one ray per pixel is 8.3 % (relative
+    RMSE) from a 4 x 4 supersampled image, the default 5.7 %. (fig5's last step at 160 x 90: 4.9 % and 1.9 %,
+    benchmarks/RESULTS.md.)"""
     from cumuliform.testing import synthetic_cumulus_field
-    from cumuliform.render.renderer import ANTIALIAS_SUPERSAMPLE, _edge_pixels
 
     d, grid = synthetic_cumulus_field(shape=(32, 64, 64), voxel_size=100.0, clouds=10, seed=2)
     camera = Camera.view(grid, "side", 160, 90, density=d)
@@ -499,13 +498,32 @@ def test_antialiasing_approaches_4x4_supersampling_at_half_a_ray_more():
     default = render(*args, settings=octaves)
     fine = render(*args, settings=octaves.replace(supersample=4))
     assert relative_rmse(one, fine) > 0.08
-    assert relative_rmse(default, fine) < 0.065
-    refined = _edge_pixels(one, octaves.antialias_budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance)
-    assert 0 < refined.size * ANTIALIAS_SUPERSAMPLE**2 <= 0.5 * camera.width * camera.height
+    assert relative_rmse(default, fine) < 0.062
     # path-traced multiple scattering does not change the comparison: both images share its cells and streams
     path_default = render(*args)
     path_fine = render(*args, settings=RenderSettings(supersample=4))
-    assert relative_rmse(path_default, path_fine) < 0.07
+    assert relative_rmse(path_default, path_fine) < 0.035
+
+
+def test_antialiasing_spends_its_budget_on_two_levels():
+    """2 x 2 rays on the pixels of highest contrast (at most half the budget), then 4 x 4 on those the 2 x 2 rays
+    changed most, never more rays than the budget in all."""
+    from cumuliform.render.renderer import ANTIALIAS_FINE, ANTIALIAS_SUPERSAMPLE, _antialias
+
+    rng = np.random.default_rng(3)
+    image = rng.gamma(0.5, 1.0, size=(40, 50, 3))
+    calls = []
+
+    def march(pixels: np.ndarray, n: int) -> None:
+        calls.append((pixels.copy(), n))
+        image.reshape(-1, 3)[pixels] *= 1.0 + rng.random((pixels.size, 1))  # the rays change the pixels
+
+    _antialias(image, 1.0, 0.0, march)
+    (first, n1), (second, n2) = calls
+    assert (n1, n2) == (ANTIALIAS_SUPERSAMPLE, ANTIALIAS_FINE)
+    assert first.size * n1**2 <= 0.5 * image.shape[0] * image.shape[1]
+    assert np.isin(second, first).all() and second.size > 0
+    assert first.size * n1**2 + second.size * n2**2 <= 1.0 * image.shape[0] * image.shape[1]
 
 
 def test_antialiasing_takes_the_fewest_pixels_that_leave_the_contrast_within_tolerance():
@@ -546,8 +564,9 @@ def test_antialiasing_spends_less_where_pixels_are_small_against_the_clouds():
     args = (d, grid, camera, Sun(), Sky(), Ground())
     octaves = RenderSettings(ms_model="octaves")
     one = render(*args, settings=octaves.replace(antialias=False))
-    refined = _edge_pixels(one, octaves.antialias_budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance)
-    assert 0 < refined.size < 0.9 * int(octaves.antialias_budget * 960 * 540 / ANTIALIAS_SUPERSAMPLE**2)
+    budget = 0.5 * octaves.antialias_budget  # the first level's share
+    refined = _edge_pixels(one, budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance)
+    assert 0 < refined.size < 0.9 * int(budget * 960 * 540 / ANTIALIAS_SUPERSAMPLE**2)
     fine = render(*args, settings=octaves.replace(supersample=3))
     default = relative_rmse(render(*args, settings=octaves), fine)
     whole_budget = relative_rmse(render(*args, settings=octaves.replace(antialias_tolerance=0.0)), fine)

@@ -39,6 +39,7 @@ ground (aerial perspective) is composited once per ray at the cloud's opacity-we
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal, NamedTuple
 
@@ -62,9 +63,12 @@ MS_FILTER_RANGE = 2.0
 MS_FILTER_KAPPA = 2.0
 """How many standard deviations of their noise two cells' estimates may differ by and still mix (1: 10 % error
 on the validation side view against 7 % with 2; 3 and 4 blur the rims toward the sun again)."""
+ANTIALIAS_FINE = 4
+"""Rays per axis of the anti-aliasing's second level, where the first level's 2 x 2 rays changed a pixel most."""
 ANTIALIAS_SUPERSAMPLE = 2
-"""Rays per axis where ``antialias`` marches a pixel again: 2 x 2 reached 4.3 % of 4 x 4 supersampling on fig5 at
-160 x 90 for half a ray more per pixel, where 3 x 3 reached 5.5 % and 4 x 4 6.2 % (fewer pixels fit the budget)."""
+"""Rays per axis of the anti-aliasing's first level: with one level, 2 x 2 reached 4.3 % of 4 x 4 supersampling on
+fig5 at 160 x 90 for half a ray more per pixel, where 3 x 3 reached 5.5 % and 4 x 4 6.2 % (fewer pixels fit the
+budget)."""
 
 EXTINCTION_PER_QC = 100.0
 """Default extinction (1/m) per unit cloud-water mixing ratio (kg/kg): sigma_t = 100 q_c, so q_c = 0.5 g/kg gives
@@ -133,14 +137,16 @@ class RenderSettings:
     """Each pixel averages supersample^2 rays on a regular sub-pixel grid (a box filter, like Mitsuba's ``box``
     pixel filter); 1: one ray through the pixel centre, plus ``antialias``. 1..8."""
     antialias: bool = True
-    """With supersample 1: march the pixels that differ most from a neighbour again with 2 x 2 rays (adaptive
-    supersampling of silhouettes and shadow edges)."""
-    antialias_budget: float = 0.5
-    """Extra rays of ``antialias``, as a fraction of one ray per pixel (0..8): 0.5 costs at most 1.5x."""
+    """With supersample 1: march the pixels that differ most from a neighbour again with 2 x 2 rays, and those the
+    2 x 2 rays changed most with 4 x 4 (adaptive supersampling of silhouettes, thin rims and shadow edges)."""
+    antialias_budget: float = 1.0
+    """Extra rays of ``antialias`` at most, per pixel (0..8): fig5 at 160 x 90 takes all of them, for 1.3x the time
+    of one ray per pixel."""
     antialias_tolerance: float = 0.02
-    """``antialias`` stops once the pixels it leaves have a neighbour contrast whose RMS is at most this fraction
-    of the image's mean radiance (0..1; 0: the whole budget). fig5 at 160 x 90 takes the whole budget, at
-    1280 x 720 about 3 % of its pixels (docs/rendering.md section 4)."""
+    """Each level of ``antialias`` stops once the pixels it leaves have an error estimate (their contrast; the
+    change the first level made) whose RMS is at most this fraction of the image's mean radiance (0..1; 0: the
+    whole budget). fig5 at 160 x 90 takes the whole budget, at 1280 x 720 0.8 % of its pixels get 2 x 2 rays and
+    none 4 x 4 (docs/rendering.md section 4)."""
     jitter: bool = True
     """Offset each pixel's step lattice by a hashed random fraction of a step (no banding; deterministic)."""
     seed: int = 0
@@ -458,10 +464,7 @@ def render(
 
         march(np.arange(camera.width * camera.height, dtype=np.int64), settings.supersample)
         if shading == "physical" and settings.antialias and settings.supersample == 1:
-            edges = _edge_pixels(out, settings.antialias_budget, ANTIALIAS_SUPERSAMPLE,
-                                  settings.antialias_tolerance)
-            if edges.size:
-                march(edges, ANTIALIAS_SUPERSAMPLE)
+            _antialias(out, settings.antialias_budget, settings.antialias_tolerance, march)
         if path_traced:
             ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir,
                                       float(sun_irr.mean()), settings, alpha, out, env, below, ground is not None)
@@ -512,13 +515,33 @@ def _add_sun_disk(out: np.ndarray, alpha: np.ndarray, camera: Camera, sky: SkyVi
     out[r0:r1, c0:c1] += (1.0 - alpha[r0:r1, c0:c1, None]) * disk
 
 
+def _antialias(out: np.ndarray, budget: float, tolerance: float,
+               march: Callable[[np.ndarray, int], None]) -> None:
+    """Adaptive supersampling in two levels, at most ``budget`` extra rays per pixel in all: the pixels that
+    differ most from a neighbour are marched again with 2 x 2 rays (``_edge_pixels``, half the budget at most),
+    then those of them whose value the 2 x 2 rays changed most with 4 x 4 (a silver lining thinner than a pixel:
+    on fig6 toward the sun the single scattering is 51 % from converged with one ray, 11 % after 2 x 2, 2 % with
+    4 x 4). Each level stops once what it leaves is within ``tolerance`` (``_worst_first``)."""
+    rays = int(budget * out.shape[0] * out.shape[1])
+    edges = _edge_pixels(out, 0.5 * budget, ANTIALIAS_SUPERSAMPLE, tolerance)
+    if not edges.size:
+        return
+    flat = out.reshape(-1, 3)
+    before = flat[edges].sum(axis=1, dtype=np.float64)
+    march(edges, ANTIALIAS_SUPERSAMPLE)
+    change = np.abs(flat[edges].sum(axis=1, dtype=np.float64) - before)
+    limit = (rays - edges.size * ANTIALIAS_SUPERSAMPLE**2) // ANTIALIAS_FINE**2
+    fine = _worst_first(change, limit, tolerance * float(out.sum(axis=2, dtype=np.float64).mean()), flat.shape[0])
+    if fine.size:
+        march(np.sort(edges[fine]), ANTIALIAS_FINE)
+
+
 def _edge_pixels(image: np.ndarray, budget: float, n: int, tolerance: float) -> np.ndarray:
-    """Flat indices of the pixels to march again with n x n rays: those whose radiance differs most from a
-    neighbour's (the contrast: the largest absolute difference over the 8 neighbours, summed over the channels),
-    at most ``budget * pixels / n^2`` of them, and no more than it takes for the pixels left to have a contrast
-    whose RMS is at most ``tolerance`` times the image's mean radiance (aliasing scales with the contrast, so a
-    smooth image, or one whose pixels are small against its clouds, costs little extra). Ties keep the lower
-    index, so the choice does not depend on anything but the image."""
+    """Flat indices (sorted) of the pixels to march again with n x n rays: those whose radiance differs most from
+    a neighbour's (the contrast: the largest absolute difference over the 8 neighbours, summed over the
+    channels), at most ``budget * pixels / n^2`` of them, and no more than ``_worst_first`` takes with
+    ``tolerance`` times the image's mean radiance (aliasing scales with the contrast, so a smooth image, or one
+    whose pixels are small against its clouds, costs little extra)."""
     lum = image.sum(axis=2, dtype=np.float64)
     padded = np.pad(lum, 1, mode="edge")
     h, w = lum.shape
@@ -528,13 +551,18 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int, tolerance: float) -> 
             if dy or dx:
                 np.maximum(contrast, np.abs(padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] - lum), out=contrast)
     flat = contrast.reshape(-1)
-    limit = int(budget * flat.size / (n * n))
-    order = np.argsort(-flat, kind="stable")
-    # left[k]: the contrast's sum of squares over the pixels not among the first k
-    left = np.concatenate([np.cumsum((flat[order] ** 2)[::-1])[::-1], [0.0]])
-    allowed = (tolerance * float(lum.mean())) ** 2 * flat.size
-    count = min(limit, int(np.argmax(left <= allowed)))
-    return np.sort(order[:count]).astype(np.int64)
+    chosen = _worst_first(flat, int(budget * flat.size / (n * n)), tolerance * float(lum.mean()), flat.size)
+    return np.sort(chosen).astype(np.int64)
+
+
+def _worst_first(error: np.ndarray, limit: int, tolerance: float, pixels: int) -> np.ndarray:
+    """Indices into ``error`` (a per-pixel error estimate), largest first: at most ``limit``, and no more than it
+    takes for the RMS over ``pixels`` pixels of the errors left to be at most ``tolerance``. Ties keep the lower
+    index, so the choice depends on nothing but the values."""
+    order = np.argsort(-error, kind="stable")
+    left = np.concatenate([np.cumsum((error[order] ** 2)[::-1])[::-1], [0.0]])  # left[k]: what the first k leave
+    count = min(max(limit, 0), int(np.argmax(left <= tolerance**2 * pixels)))
+    return order[:count]
 
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
