@@ -48,7 +48,8 @@ def test_the_uniform_model_keeps_the_frames_before_the_sky_table():
     this project's 2-core x86-64 machines: first rendered before the [sky] table (commit ddfe712), so that the
     uniform sky's code path kept its bytes through it; rendered again when the path tracer's estimator, the
     sun's transmittance and the anti-aliasing changed on purpose (docs/rendering.md section 4). Fastmath kernels
-    may round differently on another CPU family; there, regenerate the file (the loop below, saved instead of compared)."""
+    may round differently on another CPU family; there, regenerate the file (the loop below, saved instead of
+    compared)."""
     golden = np.load(GOLDEN)
     for name, (args, kwargs) in golden_cases().items():
         image = render(*args, **kwargs)
