@@ -43,7 +43,7 @@ from cumuliform.render import sky_kernels as SK
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "brick_exit", "brick_max", "sun_depth_at",
+    "render_kernel", "box_interval", "brick_exit", "brick_max", "sun_depth_at", "neighbour_contrast",
 ]
 
 BRICK = 8
@@ -286,6 +286,27 @@ def brick_max(density, brick):
                     for i in range(bx * brick, min(nx, (bx + 1) * brick + 1)):
                         m = max(m, density[k, j, i])
             out[bz, by, bx] = m
+    return out
+
+
+@njit(cache=True, parallel=True)
+def neighbour_contrast(image):
+    """float64 (h, w): each pixel's largest absolute difference from its 8 neighbours (edge pixels have fewer) in
+    the sum of the image's channels."""
+    h, w, channels = image.shape
+    lum = np.zeros((h, w))
+    for r in prange(h):
+        for c in range(w):
+            for k in range(channels):
+                lum[r, c] += image[r, c, k]
+    out = np.zeros((h, w))
+    for r in prange(h):
+        for c in range(w):
+            best = 0.0
+            for dr in range(max(r - 1, 0), min(r + 2, h)):
+                for dc in range(max(c - 1, 0), min(c + 2, w)):
+                    best = max(best, abs(lum[dr, dc] - lum[r, c]))
+            out[r, c] = best
     return out
 
 

@@ -542,27 +542,26 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int, tolerance: float) -> 
     channels), at most ``budget * pixels / n^2`` of them, and no more than ``_worst_first`` takes with
     ``tolerance`` times the image's mean radiance (aliasing scales with the contrast, so a smooth image, or one
     whose pixels are small against its clouds, costs little extra)."""
-    lum = image.sum(axis=2, dtype=np.float64)
-    padded = np.pad(lum, 1, mode="edge")
-    h, w = lum.shape
-    contrast = np.zeros_like(lum)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if dy or dx:
-                np.maximum(contrast, np.abs(padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] - lum), out=contrast)
-    flat = contrast.reshape(-1)
-    chosen = _worst_first(flat, int(budget * flat.size / (n * n)), tolerance * float(lum.mean()), flat.size)
+    flat = kernels.neighbour_contrast(image).reshape(-1)
+    mean = float(image.sum(axis=2, dtype=np.float64).mean())
+    chosen = _worst_first(flat, int(budget * flat.size / (n * n)), tolerance * mean, flat.size)
     return np.sort(chosen).astype(np.int64)
 
 
 def _worst_first(error: np.ndarray, limit: int, tolerance: float, pixels: int) -> np.ndarray:
     """Indices into ``error`` (a per-pixel error estimate), largest first: at most ``limit``, and no more than it
     takes for the RMS over ``pixels`` pixels of the errors left to be at most ``tolerance``. Ties keep the lower
-    index, so the choice depends on nothing but the values."""
-    order = np.argsort(-error, kind="stable")
-    left = np.concatenate([np.cumsum((error[order] ** 2)[::-1])[::-1], [0.0]])  # left[k]: what the first k leave
-    count = min(max(limit, 0), int(np.argmax(left <= tolerance**2 * pixels)))
-    return order[:count]
+    index, so the choice depends on nothing but the values. Only errors above ``tolerance`` can be needed (once
+    they are taken the rest is within it), so only they are sorted."""
+    above = error > tolerance
+    below = float(np.sum(np.square(error[~above], dtype=np.float64)))
+    candidates = np.flatnonzero(above)
+    order = candidates[np.argsort(-error[candidates], kind="stable")]
+    # left[k]: the sum of squares the first k candidates leave
+    left = np.concatenate([np.cumsum(np.square(error[order], dtype=np.float64)[::-1])[::-1], [0.0]]) + below
+    fits = left <= tolerance**2 * pixels
+    count = int(np.argmax(fits)) if fits.any() else order.size
+    return order[:min(max(limit, 0), count)]
 
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
