@@ -540,7 +540,7 @@ def test_antialiasing_takes_the_fewest_pixels_that_leave_the_contrast_within_tol
     contrast = np.max([np.abs(padded[1 + dy:61 + dy, 1 + dx:81 + dx] - lum)
                        for dy in (-1, 0, 1) for dx in (-1, 0, 1)], axis=0).reshape(-1)
     for tolerance in (0.005, 0.02, 0.05):
-        chosen = _edge_pixels(image, 8.0, 2, tolerance)
+        chosen = _edge_pixels(image, 8.0, 2, tolerance * lum.mean())
         left = np.ones(contrast.size, dtype=bool)
         left[chosen] = False
         assert np.sqrt(np.mean(np.where(left, contrast, 0.0) ** 2)) <= tolerance * lum.mean()
@@ -565,7 +565,7 @@ def test_antialiasing_spends_less_where_pixels_are_small_against_the_clouds():
     octaves = RenderSettings(ms_model="octaves")
     one = render(*args, settings=octaves.replace(antialias=False))
     budget = 0.5 * octaves.antialias_budget  # the first level's share
-    refined = _edge_pixels(one, budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance)
+    refined = _edge_pixels(one, budget, ANTIALIAS_SUPERSAMPLE, octaves.antialias_tolerance * one.sum(axis=2).mean())
     assert 0 < refined.size < 0.9 * int(budget * 960 * 540 / ANTIALIAS_SUPERSAMPLE**2)
     fine = render(*args, settings=octaves.replace(supersample=3))
     default = relative_rmse(render(*args, settings=octaves), fine)

@@ -436,8 +436,11 @@ def render(
         else:
             perm, iperm, sp = _sweep_layout(sun_dir)
             tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
-        if amb_k > 0.0 and (sky is not None or ground is not None):  # also the ground's sky occlusion
+        if amb_k > 0.0 and use_ambient:
             tau_up, tau_col = kernels.column_optical_depth(d, k, h)
+        elif amb_k > 0.0 and ground is not None:  # the ground's sky occlusion only: the whole columns
+            tau_up = np.zeros((1, 1, 1), dtype=np.float32)
+            tau_col = (d.sum(axis=0, dtype=np.float64) * (k * h)).astype(np.float32)
         else:
             tau_up = np.zeros((1, 1, 1), dtype=np.float32)
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
@@ -523,7 +526,8 @@ def _antialias(out: np.ndarray, budget: float, tolerance: float,
     on fig6 toward the sun the single scattering is 51 % from converged with one ray, 11 % after 2 x 2, 2 % with
     4 x 4). Each level stops once what it leaves is within ``tolerance`` (``_worst_first``)."""
     rays = int(budget * out.shape[0] * out.shape[1])
-    edges = _edge_pixels(out, 0.5 * budget, ANTIALIAS_SUPERSAMPLE, tolerance)
+    allowed = tolerance * 3.0 * float(np.mean(out, dtype=np.float64))  # of the mean radiance summed over channels
+    edges = _edge_pixels(out, 0.5 * budget, ANTIALIAS_SUPERSAMPLE, allowed)
     if not edges.size:
         return
     flat = out.reshape(-1, 3)
@@ -531,7 +535,7 @@ def _antialias(out: np.ndarray, budget: float, tolerance: float,
     march(edges, ANTIALIAS_SUPERSAMPLE)
     change = np.abs(flat[edges].sum(axis=1, dtype=np.float64) - before)
     limit = (rays - edges.size * ANTIALIAS_SUPERSAMPLE**2) // ANTIALIAS_FINE**2
-    fine = _worst_first(change, limit, tolerance * float(out.sum(axis=2, dtype=np.float64).mean()), flat.shape[0])
+    fine = _worst_first(change, limit, allowed, flat.shape[0])
     if fine.size:
         march(np.sort(edges[fine]), ANTIALIAS_FINE)
 
@@ -540,12 +544,10 @@ def _edge_pixels(image: np.ndarray, budget: float, n: int, tolerance: float) -> 
     """Flat indices (sorted) of the pixels to march again with n x n rays: those whose radiance differs most from
     a neighbour's (the contrast: the largest absolute difference over the 8 neighbours, summed over the
     channels), at most ``budget * pixels / n^2`` of them, and no more than ``_worst_first`` takes with
-    ``tolerance`` times the image's mean radiance (aliasing scales with the contrast, so a smooth image, or one
+    ``tolerance`` (radiance summed over the channels; aliasing scales with the contrast, so a smooth image, or one
     whose pixels are small against its clouds, costs little extra)."""
     flat = kernels.neighbour_contrast(image).reshape(-1)
-    mean = float(image.sum(axis=2, dtype=np.float64).mean())
-    chosen = _worst_first(flat, int(budget * flat.size / (n * n)), tolerance * mean, flat.size)
-    return np.sort(chosen).astype(np.int64)
+    return np.sort(_worst_first(flat, int(budget * flat.size / (n * n)), tolerance, flat.size)).astype(np.int64)
 
 
 def _worst_first(error: np.ndarray, limit: int, tolerance: float, pixels: int) -> np.ndarray:
