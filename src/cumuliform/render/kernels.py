@@ -43,7 +43,7 @@ from cumuliform.render import sky_kernels as SK
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "brick_exit", "brick_max", "sun_depth_at", "neighbour_contrast",
+    "render_kernel", "box_interval", "brick_exit", "brick_max", "sun_depth_at", "neighbour_contrast", "spread_stride",
 ]
 
 BRICK = 8
@@ -289,6 +289,25 @@ def brick_max(density, brick):
     return out
 
 
+@njit(cache=True)
+def spread_stride(n):
+    """A stride coprime with n near n / golden ratio: (t * stride) % n visits 0..n-1 once, and any run of
+    consecutive t lands spread over the range. Numba hands each thread a contiguous share of a ``prange``; a
+    frame's clouds fill a band of its rows, so the loops over pixels and cells go through them in this order
+    (fig5 at 1280 x 720 on 2 threads, against one: the march 1.25-1.5x -> 1.8-2.0x as fast, the path tracer
+    1.4-1.7x -> 1.9x). Which thread does what changes no result."""
+    if n <= 2:
+        return 1
+    s = max(1, int(n * 0.6180339887498949))
+    while True:
+        a, b = s, n
+        while b:
+            a, b = b, a % b
+        if a == 1:
+            return s
+        s += 1
+
+
 @njit(cache=True, parallel=True)
 def neighbour_contrast(image):
     """float64 (h, w): each pixel's largest absolute difference from its 8 neighbours (edge pixels have fewer) in
@@ -325,6 +344,9 @@ def _ms_transmittance(tau, oct_a, oct_b):
         norm += oct_a[o]
     return acc / norm
 
+
+LANE_BLOCK = 64
+"""Pixels per block of the march's parallel loop (``spread_stride``)."""
 
 MIN_SHADED = 1e-5
 """A march sample whose share of the source (transmittance x opacity of its segment) is below this is not lit:
@@ -819,11 +841,15 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
     aspect = width / height
     n_oct = oct_a.shape[0]
     inv = 1.0 / (supersample * supersample)
-    for p in prange(pixels.shape[0]):
+    n = pixels.shape[0]
+    blocks = (n + LANE_BLOCK - 1) // LANE_BLOCK
+    stride = spread_stride(blocks)
+    for t in prange(blocks):
         phase = np.empty(n_oct, dtype=np.float64)
-        row = pixels[p] // width
-        col = pixels[p] % width
-        if True:
+        block = (t * stride) % blocks  # each thread's share of t is spread over the whole image
+        for p in range(block * LANE_BLOCK, min(n, (block + 1) * LANE_BLOCK)):
+            row = pixels[p] // width
+            col = pixels[p] % width
             r = 0.0
             g = 0.0
             b = 0.0

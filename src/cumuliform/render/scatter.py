@@ -45,7 +45,7 @@ from numba import njit, prange
 
 from cumuliform.render import sky_kernels as SK
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit, brick_max,
-                                       sun_depth_at)
+                                       spread_stride, sun_depth_at)
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
 
@@ -366,7 +366,9 @@ def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
     aspect = width / height
     rows, cols = samples.shape
-    for r in prange(rows):
+    stride = spread_stride(rows)
+    for t in prange(rows):
+        r = (t * stride) % rows  # each thread's share spread over the image (``kernels.spread_stride``)
         stack = np.empty((STACK, 8))
         for q in range(cols):
             for c in range(5):
