@@ -715,3 +715,18 @@ def test_the_filter_smooths_noise_but_keeps_a_rim_beyond_the_noise():
     kept = _bilateral(rim, alpha, guide, 1.0, rim, np.full((rows, cols), 0.01))
     np.testing.assert_allclose(kept[:, 4], 5.0, rtol=1e-3)
     np.testing.assert_allclose(kept[:, 0], 1.0, rtol=1e-3)
+
+
+def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():
+    """The compiled loops' order (``kernels.spread_stride``): a permutation of 0..n-1 whose first and second halves
+    (what two threads get) each take about half of any band of rows, such as a frame's cloudy ones."""
+    from cumuliform.render.kernels import spread_stride
+
+    for n in range(1, 400):
+        stride = spread_stride(n)
+        order = (np.arange(n) * stride) % n
+        assert sorted(order.tolist()) == list(range(n))
+    order = (np.arange(103) * spread_stride(103)) % 103
+    first = set(order[:52].tolist())
+    band = range(33, 65)  # fig5's cloudy rows of cells at 1280 x 720
+    assert 12 <= sum(r in first for r in band) <= 20
