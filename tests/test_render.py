@@ -728,5 +728,5 @@ def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():
         assert sorted(order.tolist()) == list(range(n))
     order = (np.arange(103) * spread_stride(103)) % 103
     first = set(order[:52].tolist())
-    band = range(33, 65)  # fig5's cloudy rows of cells at 1280 x 720
-    assert 12 <= sum(r in first for r in band) <= 20
+    for band in (range(33, 65), range(10, 30), range(60, 100), range(0, 40)):  # contiguous halves: 19, 20, 0, 40
+        assert abs(sum(r in first for r in band) - len(band) / 2) <= 2
