@@ -677,9 +677,8 @@ def test_mis_directions_estimate_the_second_order_phase_product():
 
 
 def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
-    """The second pass shares its budget in proportion to the cells' standard deviation per path (pooled over
-    their neighbours): a noisy half gets more paths than a quiet one, every occupied cell keeps a floor, empty
-    cells get none."""
+    """The second pass shares its budget in proportion to the cells' (pooled) standard deviation per path: a
+    noisy half gets more paths than a quiet one, every occupied cell keeps a floor, empty cells get none."""
     from cumuliform.render.renderer import _adaptive_samples
 
     rows, cols, n0 = 8, 12, 4
@@ -698,35 +697,6 @@ def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
     assert (extra[:, -2:] == 0).all() and (extra[:, :-2] > 0).all()
     assert extra[:, :4].mean() > 8 * extra[:, 6:-2].mean()
     assert (_adaptive_samples(pilot, pilot_n, 0, 1.0) == 0).all()
-
-
-def test_a_cells_share_of_the_adaptive_paths_does_not_see_its_own_pilot():
-    """The allocation pools the pilot over a cell's 8 neighbours, not the cell itself: with its own paths in it, a
-    cell whose pilot drew bright outliers got more paths to dilute them and one that drew none fewer, and the
-    views came out 0.5-1.3 % too dark. Changing one cell's pilot changes its neighbours' deviation, not its own."""
-    from cumuliform.render.renderer import _neighbours_deviation
-
-    rng = np.random.default_rng(7)
-    pilot_n = np.full((6, 7), 5, dtype=np.int32)
-    pilot_n[0, 0] = 0
-    pilot_n[5, 6] = 3
-    pilot = np.zeros((6, 7, 5))
-    x = rng.gamma(0.5, 1.0, size=(6, 7, 5))
-    pilot[..., 0] = x.sum(axis=2)
-    pilot[..., 4] = (x * x).sum(axis=2)
-    before = _neighbours_deviation(pilot, pilot_n, 1.0)
-    changed = pilot.copy()
-    changed[3, 3, 0] += 40.0
-    changed[3, 3, 4] += 1600.0  # one bright outlier
-    after = _neighbours_deviation(changed, pilot_n, 1.0)
-    assert after[3, 3] == before[3, 3]
-    ring = np.zeros((6, 7), dtype=bool)
-    ring[2:5, 2:5] = True
-    ring[3, 3] = False
-    assert (after[ring] > before[ring]).all() and (after[~ring] == before[~ring]).all()
-    assert before[0, 0] == 0.0  # unoccupied
-    lonely = _neighbours_deviation(pilot[:1, :1], pilot_n[1:2, 1:2], 1.0)
-    assert np.isnan(lonely[0, 0])  # no neighbour to say anything: the allocation gives it the mean share
 
 
 def test_the_filter_smooths_noise_but_keeps_a_rim_beyond_the_noise():

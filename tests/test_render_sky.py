@@ -46,10 +46,10 @@ def golden_cases() -> dict[str, tuple[tuple, dict]]:
 def test_the_uniform_model_keeps_the_frames_before_the_sky_table():
     """``GOLDEN`` holds ``golden_cases()`` (``np.savez_compressed`` of each case's ``render(*args, **kwargs)``) on
     this project's 2-core x86-64 machines: first rendered before the [sky] table (commit ddfe712), so that the
-    uniform sky's code path kept its bytes through it; rendered again when the path tracer's estimator (and its
-    allocation), the sun's transmittance and the anti-aliasing changed on purpose (docs/rendering.md section 4).
-    Fastmath kernels may round differently on another CPU family; there, regenerate the file (the loop below,
-    saved instead of compared)."""
+    uniform sky's code path kept its bytes through it; rendered again when the path tracer's estimator, the
+    sun's transmittance and the anti-aliasing changed on purpose (docs/rendering.md section 4). Fastmath kernels
+    may round differently on another CPU family; there, regenerate the file (the loop below, saved instead of
+    compared)."""
     golden = np.load(GOLDEN)
     for name, (args, kwargs) in golden_cases().items():
         image = render(*args, **kwargs)

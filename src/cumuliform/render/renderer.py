@@ -658,32 +658,22 @@ def _ms_allocation(occupied: np.ndarray, settings: RenderSettings) -> tuple[np.n
 
 def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_weight: float) -> np.ndarray:
     """Paths per cell (int32) for the second pass: ``budget`` shared in proportion to each cell's standard
-    deviation per path (``_neighbours_deviation``), which minimises the sum of the cells' variances; every occupied
-    cell keeps a floor of a tenth of the mean share, and none takes more than 16 times it."""
+    deviation per path (the pilot's, pooled over its 3 x 3 neighbours: a few paths per cell say little alone),
+    which minimises the sum of the cells' variances; every occupied cell keeps a floor of a tenth of the mean
+    share, and none takes more than 16 times it."""
     if budget <= 0:
         return np.zeros_like(pilot_n)
     occupied = pilot_n > 0
-    sigma = _neighbours_deviation(pilot, pilot_n, sun_weight)
+    n = np.maximum(pilot_n, 1).astype(np.float64)
+    var = _path_moments(pilot, n, sun_weight)[1] * occupied
+    pooled = _box3(var * n) / np.maximum(_box3(n * occupied), 1.0)
+    sigma = np.sqrt(pooled) * occupied
     if not sigma.any():
         share = occupied.astype(np.float64)
     else:
-        mean_sigma = float(sigma[occupied & (sigma > 0.0)].mean())
-        sigma = np.where(np.isnan(sigma), mean_sigma, sigma)
+        mean_sigma = float(sigma[occupied].mean())
         share = np.clip(sigma, 0.1 * mean_sigma, 16.0 * mean_sigma) * occupied
     return np.rint(budget * share / share.sum()).astype(np.int32)
-
-
-def _neighbours_deviation(pilot: np.ndarray, pilot_n: np.ndarray, sun_weight: float) -> np.ndarray:
-    """Each occupied cell's standard deviation per path, pooled over the pilot paths of its 8 neighbours (a few
-    paths per cell say little alone), NaN where it has no occupied neighbour, 0 where unoccupied. Not its own
-    paths: a cell whose own pilot drew bright paths would then get more paths to dilute them, and one whose pilot
-    drew dark ones fewer, which made every view 0.5-1.3 % too dark (docs/rendering.md section 4.1)."""
-    occupied = pilot_n > 0
-    n = np.maximum(pilot_n, 1).astype(np.float64)
-    var = _path_moments(pilot, n, sun_weight)[1] * occupied
-    count = _box3(n * occupied, centre=False)
-    pooled = np.divide(_box3(var * n, centre=False), count, out=np.full_like(var, np.nan), where=count > 0)
-    return np.where(occupied, np.sqrt(np.maximum(pooled, 0.0)), 0.0)  # NaN stays NaN
 
 
 def _path_moments(sums: np.ndarray, count: np.ndarray, sun_weight: float) -> tuple[np.ndarray, np.ndarray]:
@@ -693,12 +683,11 @@ def _path_moments(sums: np.ndarray, count: np.ndarray, sun_weight: float) -> tup
     return mean, np.maximum(sums[..., 4] / count - mean**2, 0.0)
 
 
-def _box3(a: np.ndarray, centre: bool = True) -> np.ndarray:
-    """Sum over each cell's 3 x 3 neighbourhood (zero outside); without the cell itself when not ``centre``."""
+def _box3(a: np.ndarray) -> np.ndarray:
+    """Sum over each cell's 3 x 3 neighbourhood (zero outside)."""
     p = np.pad(a, 1)
     rows, cols = a.shape
-    return sum(p[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols] for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-               if centre or dy or dx)
+    return sum(p[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 
 
 def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, value: np.ndarray,

@@ -63,8 +63,8 @@ second-order variance for 10-25 % more time)."""
 DELTA_FRACTION = 0.5
 """The share of delta-M's forward peak (g_forward^2) taken out of the forward lobe: with all of it the scaled walk
 was 3-4 % too bright toward the sun on the primitive and 17 % on fig6 (its one-pixel rims; the exact estimator
-within 1 % of Mitsuba's there); with half, every view's mean is within 3.5 % of Mitsuba's (2 % of the exact
-path tracer's), at 1.2-2x the variance of the full scaling (docs/rendering.md section 4.1; 0.7 left fig6 from below 6-7 % too bright)."""
+within 1 % of Mitsuba's there); with half, every view's mean is within 3 % of Mitsuba's, at 1.2-2x the
+variance of the full scaling (docs/rendering.md section 4.1; 0.7 left fig6 from below 6-7 % too bright)."""
 
 DELTA_M_FROM = 2
 """The first vertex of the delta-M-scaled walk (docs/rendering.md section 4.1; 3 made the views 4-11 % too bright:
