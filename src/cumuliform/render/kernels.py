@@ -11,9 +11,9 @@ Kernels:
   one sweep plane by plane away from that direction (the planes are those of the array's axis 0: callers permute
   the grid so that axis 0 is the direction's dominant axis). Each voxel's ray is followed back to the previous
   plane, whose optical depth is interpolated there (clamped Catmull-Rom) and whose extinction bilinearly; the
-  segment in between (inside one trilinear cell: a cubic) is integrated with Simpson's rule. A ray that leaves through a side face before reaching
-  the previous plane gets its own voxel's extinction over the part of the step inside the box. Sequential over
-  planes, parallel within a plane.
+  segment in between (inside one trilinear cell: a cubic) is integrated with Simpson's rule. A ray that leaves
+  through a side face before reaching the previous plane gets its own voxel's extinction over the part of the step
+  inside the box. Sequential over planes, parallel within a plane.
 * ``sun_depth_at``: the optical depth toward the sun from any point: a short march through the first voxels,
   then the sweep's value interpolated where it ends (what the camera march and the path tracer use).
 * ``column_optical_depth``: optical depth straight up, and of whole columns (the ambient light's occlusion).

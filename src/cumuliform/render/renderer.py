@@ -436,13 +436,12 @@ def render(
         else:
             perm, iperm, sp = _sweep_layout(sun_dir)
             tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
+        tau_up = np.zeros((1, 1, 1), dtype=np.float32)  # read only by the march's ambient term
         if amb_k > 0.0 and use_ambient:
             tau_up, tau_col = kernels.column_optical_depth(d, k, h)
-        elif amb_k > 0.0 and ground is not None:  # the ground's sky occlusion only: the whole columns
-            tau_up = np.zeros((1, 1, 1), dtype=np.float32)
+        elif amb_k > 0.0 and ground is not None:  # the ground's sky occlusion only: column_optical_depth's tau_col
             tau_col = (d.sum(axis=0, dtype=np.float64) * (k * h)).astype(np.float32)
         else:
-            tau_up = np.zeros((1, 1, 1), dtype=np.float32)
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
         below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, env.below_sun,
                                        env.below_sky, env.below_albedo, ground is not None, amb_k, ground_a,
@@ -526,7 +525,7 @@ def _antialias(out: np.ndarray, budget: float, tolerance: float,
     on fig6 toward the sun the single scattering is 51 % from converged with one ray, 11 % after 2 x 2, 2 % with
     4 x 4). Each level stops once what it leaves is within ``tolerance`` (``_worst_first``)."""
     rays = int(budget * out.shape[0] * out.shape[1])
-    allowed = tolerance * 3.0 * float(np.mean(out, dtype=np.float64))  # of the mean radiance summed over channels
+    allowed = tolerance * out.shape[2] * float(np.mean(out, dtype=np.float64))  # of the channels' summed mean
     edges = _edge_pixels(out, 0.5 * budget, ANTIALIAS_SUPERSAMPLE, allowed)
     if not edges.size:
         return
