@@ -700,21 +700,53 @@ def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
 
 
 def test_the_filter_smooths_noise_but_keeps_a_rim_beyond_the_noise():
-    """The cross-bilateral filter's noise term: two cells whose estimates differ by many standard deviations of
-    their noise (a one-cell bright rim) keep their values; noise within its own deviation is smoothed."""
-    from cumuliform.render.renderer import _bilateral
+    """The filter's noise term: two cells whose estimates differ by many standard deviations of their noise (a
+    one-cell bright rim) keep their values; noise within its own deviation is smoothed."""
+    from cumuliform.render.renderer import _local_linear
 
     rows, cols = 9, 9
     alpha = np.ones((rows, cols))
     guide = np.zeros((rows, cols))
     noisy = 1.0 + 0.1 * np.random.default_rng(4).standard_normal((rows, cols))
-    smoothed = _bilateral(noisy, alpha, guide, 1.0, noisy, np.full((rows, cols), 0.01))
-    assert smoothed.std() < 0.6 * noisy.std()
+    (smoothed,) = _local_linear([noisy], alpha, guide, 1.5, noisy, np.full((rows, cols), 0.01))
+    assert smoothed.std() < 0.5 * noisy.std()
     rim = np.ones((rows, cols))
     rim[:, 4] = 5.0
-    kept = _bilateral(rim, alpha, guide, 1.0, rim, np.full((rows, cols), 0.01))
+    (kept,) = _local_linear([rim], alpha, guide, 1.5, rim, np.full((rows, cols), 0.01))
     np.testing.assert_allclose(kept[:, 4], 5.0, rtol=1e-3)
     np.testing.assert_allclose(kept[:, 0], 1.0, rtol=1e-3)
+
+
+def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data():
+    """The filter fits a line against the guide (the log of the march's radiance): light per unit opacity that is
+    linear in the guide comes out as it went in, where a weighted mean of the same window, whose weights lean
+    toward the more opaque side, is off by 3-70 %; where a cell's guide lies far beyond its neighbours' (a
+    silhouette) the line is not read past the values it combined. Every channel gets the same weights."""
+    from cumuliform.render.renderer import _local_linear
+
+    rows, cols = 12, 12
+    guide = np.tile(np.linspace(-4.0, 4.0, cols), (rows, 1))
+    alpha = np.tile(np.linspace(0.1, 1.0, cols), (rows, 1))
+    per_alpha = 2.0 + 0.4 * guide
+    quiet = np.full((rows, cols), 1e-6)
+    line, doubled = _local_linear([alpha * per_alpha, 2.0 * alpha * per_alpha], alpha, guide, 1.5, per_alpha, quiet)
+    np.testing.assert_allclose(line, per_alpha, rtol=1e-3)
+    np.testing.assert_allclose(doubled, 2.0 * line, rtol=1e-5)
+    offsets = np.arange(-2, 3)
+    for q in (0, 5):  # the weighted mean's error, for the line's comparison: 69 % at the edge, 3 % inside
+        c = np.clip(q + offsets, 0, cols - 1)
+        w = alpha[0, c] * np.exp(-0.5 * offsets**2 / 1.5**2 - 0.125 * (guide[0, c] - guide[0, q]) ** 2) * (
+            (q + offsets >= 0) & (q + offsets < cols))
+        assert abs((w * per_alpha[0, c]).sum() / w.sum() / per_alpha[0, q] - 1.0) > 0.025
+    cloud = np.zeros((rows, cols))
+    cloud[:, :5] = 1.0
+    cloud[:, 5] = 0.05  # a thin silhouette, brighter per unit opacity in the march than the cloud behind it
+    steep = np.tile(np.linspace(0.0, 1.0, 5).tolist() + [2.5] + [-8.0] * 6, (rows, 1))
+    light = np.where(cloud > 0, 1.0 + 0.3 * steep, 0.0)
+    light[:, 5] = 1.2
+    (fit,) = _local_linear([cloud * light], cloud, steep, 1.5, light, np.full((rows, cols), 1.0))
+    assert fit.max() <= 1.3 + 1e-6  # unclamped, the line reads 1.33 in the clear cell beside the silhouette
+    assert (fit[:, :6] >= 1.0 - 1e-6).all()
 
 
 def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():

@@ -63,6 +63,9 @@ MS_FILTER_RANGE = 2.0
 MS_FILTER_KAPPA = 2.0
 """How many standard deviations of their noise two cells' estimates may differ by and still mix (1: 10 % error
 on the validation side view against 7 % with 2; 3 and 4 blur the rims toward the sun again)."""
+MS_FILTER_RIDGE = 0.1
+"""Ridge added to the variance of the guide in the filter's slope (squared natural log): a window whose march
+radiance barely varies fits a mean, not a line through its noise (0.01 and 0.1 measured the same)."""
 ANTIALIAS_FINE = 4
 """Rays per axis of the anti-aliasing's second level, where the first level's 2 x 2 rays changed a pixel most."""
 ANTIALIAS_SUPERSAMPLE = 2
@@ -115,9 +118,9 @@ class RenderSettings:
     ms_delta_m: bool = True
     """``"path"``: walk the delta-M-scaled medium from the third scattering on (2-3x less variance, within 1 % on
     the validation views); False: the exact estimator (a reference)."""
-    ms_filter: float = 1.0
-    """``"path"``: standard deviation (cells) of a Gaussian that smooths the multiple scattering per unit opacity
-    (0: none; 0..8)."""
+    ms_filter: float = 1.5
+    """``"path"``: standard deviation (cells) of the spatial weight of the filter that smooths the multiple
+    scattering per unit opacity (a local line against the march's radiance, ``_local_linear``; 0: none; 0..8)."""
     octaves: int = 8
     """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
     tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
@@ -571,9 +574,9 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
                  alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
-    of n x n pixels, smoothed per unit opacity by a cross-bilateral filter guided by the march's (noise-free)
-    radiance per unit opacity (``_bilateral``), then per pixel its opacity times the bilinear interpolation of the
-    cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march). Under the
+    of n x n pixels, smoothed per unit opacity by local lines against the march's (noise-free) radiance per unit
+    opacity (``_local_linear``), then per pixel its opacity times the bilinear interpolation of the cells'
+    radiance per unit opacity (so the light keeps the silhouette of the full-resolution march). Under the
     physical sky also the multiply scattered sky and ground light (height, width, 3), filtered the same way;
     else None."""
     height, width = alpha.shape
@@ -628,8 +631,7 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
         mean, var = _path_moments(total, count, sun_weight)
         pooled = _box3(var / count) / np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
         safe = np.maximum(cell_alpha, 1e-6)
-        per_alpha = [_bilateral(c, cell_alpha, guide, settings.ms_filter, mean / safe, pooled / safe**2)
-                     for c in channels]
+        per_alpha = _local_linear(channels, cell_alpha, guide, settings.ms_filter, mean / safe, pooled / safe**2)
     else:
         per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
     if block == 1:
@@ -689,31 +691,63 @@ def _box3(a: np.ndarray) -> np.ndarray:
     return sum(p[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
 
 
-def _bilateral(ms: np.ndarray, alpha: np.ndarray, guide: np.ndarray, sigma: float, value: np.ndarray,
-               noise: np.ndarray) -> np.ndarray:
-    """Multiple scattering per unit opacity, smoothed: sum w ms / sum w alpha over a (6 sigma + 1)^2 window, with
-    w = exp(-d^2 / 2 sigma^2) exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2)
-    exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2 (noise_p + noise_q)): cells whose march radiance per unit
-    opacity differs (a sunlit rim next to a shadowed body) do not mix, nor do cells whose estimates differ by more
-    than their noise (a bright rim only one cell wide, which the guide alone blurred: 24 -> 14 % error on the
-    primitive toward the sun). 0 where no opacity."""
-    r = max(1, int(math.ceil(3.0 * sigma)))
-    rows, cols = ms.shape
-    pm, pa, pg, pv, pn = (np.pad(np.asarray(x, dtype=np.float64), r) for x in (ms, alpha, guide, value, noise))
-    g = np.asarray(guide, dtype=np.float64)
-    num = np.zeros((rows, cols))
-    den = np.zeros((rows, cols))
+def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
+                  value: np.ndarray, noise: np.ndarray) -> list[np.ndarray]:
+    """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares line
+    of its window's values per unit opacity against the guide (the log of the march's radiance per unit opacity;
+    slope ridge MS_FILTER_RIDGE), read at the cell's own guide and kept within the values it combined (no
+    extrapolation past them: at a silhouette the line would reach beyond its data). The window has radius
+    round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
+    exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2) exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2
+    (noise_p + noise_q)): cells whose march radiance differs much (a sunlit rim next to a shadowed body) or
+    whose estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a line, not a
+    weighted mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean
+    needed a narrow window (sigma 1); the line takes a wider one (1.5) for less noise (docs/rendering.md
+    section 4.1). 0 where no opacity."""
+    r = max(1, int(round(1.5 * sigma)))
+    rows, cols = alpha.shape
+    a = np.asarray(alpha, dtype=np.float64)
+    x = np.asarray(guide, dtype=np.float64)
+    ys = [np.divide(c, a, out=np.zeros((rows, cols)), where=a > 1e-6) for c in channels]
+    pa, px, pv, pn = (np.pad(z, r) for z in (a, x, np.asarray(value, dtype=np.float64),
+                                             np.asarray(noise, dtype=np.float64)))
+    pys = [np.pad(y, r) for y in ys]
+    windows, weights = [], []
+    s_w, s_x, s_xx = np.zeros((rows, cols)), np.zeros((rows, cols)), np.zeros((rows, cols))
+    s_y = [np.zeros((rows, cols)) for _ in ys]
+    s_xy = [np.zeros((rows, cols)) for _ in ys]
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
-            w = math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
-                -0.5 * ((pg[window] - g) / MS_FILTER_RANGE) ** 2)
+            w = pa[window] * math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
+                -0.5 * ((px[window] - x) / MS_FILTER_RANGE) ** 2)
             if dy or dx:
                 w = w * np.exp(-0.5 * (pv[window] - value) ** 2
                                / (MS_FILTER_KAPPA**2 * (pn[window] + noise) + 1e-30))
-            num += w * pm[window]
-            den += w * pa[window]
-    return np.divide(num, den, out=np.zeros_like(num), where=den > 1e-9).astype(np.float32)
+            dxg = px[window] - x
+            s_w += w
+            s_x += w * dxg
+            s_xx += w * dxg * dxg
+            for c, py in enumerate(pys):
+                s_y[c] += w * py[window]
+                s_xy[c] += w * dxg * py[window]
+            windows.append(window)
+            weights.append(w)
+    total = np.maximum(s_w, 1e-30)
+    mean_x = s_x / total
+    var_x = np.maximum(s_xx / total - mean_x**2, 0.0)
+    out = []
+    for c, py in enumerate(pys):
+        mean_y = s_y[c] / total
+        slope = (s_xy[c] / total - mean_x * mean_y) / (var_x + MS_FILTER_RIDGE + mean_x**2)
+        lo, hi = np.full((rows, cols), np.inf), np.zeros((rows, cols))
+        for window, w in zip(windows, weights):
+            counts = w > 0.01 * total
+            lo = np.where(counts, np.minimum(lo, py[window]), lo)
+            hi = np.where(counts, np.maximum(hi, py[window]), hi)
+        fit = np.clip(mean_y - slope * mean_x, np.minimum(lo, hi), hi)
+        out.append(np.where(s_w > 1e-9, fit, 0.0).astype(np.float32))
+    return out
 
 
 def _bilinear_rows_cols(a: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
