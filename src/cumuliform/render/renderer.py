@@ -108,10 +108,10 @@ class RenderSettings:
     """``"path"``: paths per multiple-scattering cell on average (1..65536; a quarter evenly, the rest where the
     first quarter's paths disagree most), fewer where ``ms_paths`` runs out; the noise falls as
     1/sqrt(samples)."""
-    ms_paths: int = 200_000
-    """``"path"``: the most paths per image (>= 1): a time budget (about a second here for a frame of thick
-    clouds). Cells with cloud share it: min(ms_samples, ms_paths // cells with cloud) each on average, at least
-    one."""
+    ms_paths: int = 400_000
+    """``"path"``: the most paths per image (>= 1): a time budget (about a second here for a 1280 x 720 frame of
+    thick clouds, fig8's). Cells with cloud share it: min(ms_samples, ms_paths // cells with cloud) each on
+    average, at least one."""
     ms_pixels: int = 20000
     """``"path"``: the most multiple-scattering cells per image (>= 1): larger images trace one cell per block of
     n x n pixels, n the smallest that fits, and interpolate (multiply scattered light is smooth)."""

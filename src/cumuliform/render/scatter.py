@@ -49,9 +49,11 @@ from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, 
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
 
-MS_BRICK = 4
-"""Edge (voxels) of the bricks whose majorants bound delta tracking: 4 fits cloud edges (measured: 8 was slower on
-thick clouds, whose bricks then span both air and the cloud's core)."""
+MS_BRICK = 2
+"""Edge (voxels) of the bricks whose majorants bound delta tracking. In thick clouds a brick that spans both the
+cloud's edge and its core bounds the edge by the core's extinction, so most collisions there are null: 2 made
+the same paths 20-42 % faster than 4 on fig6's views and fig8's frame at 1280 x 720 (2.21 -> 1.48 s), and no
+slower on fig5's; 3 was in between, 8 slower still (docs/rendering.md section 8)."""
 
 MAX_DEPTH = 1024
 """Longest path (vertices); with albedo 0.99 and roulette, practically unbounded."""
