@@ -197,7 +197,7 @@ def accuracy(args, variant: str) -> list[dict]:
 def side_by_side(path: Path, view: str, halves: tuple[np.ndarray, np.ndarray], label: str, default: np.ndarray,
                  octaves: np.ndarray) -> None:
     """The reference, the default shading and the octaves next to each other (exposure 4, enlarged 2x)."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     from cumuliform.render import tonemap
 
@@ -205,11 +205,16 @@ def side_by_side(path: Path, view: str, halves: tuple[np.ndarray, np.ndarray], l
     tiles = [Image.fromarray(tonemap(x, 4.0)).resize((2 * width, 2 * height), Image.NEAREST)
              for x in (0.5 * (halves[0] + halves[1]), default, octaves)]
     width, height = tiles[0].size
-    canvas = Image.new("RGB", (3 * width + 20, height + 14), (30, 30, 30))
+    font = ImageFont.load_default()
+    title = f"{view}: {label}"  # on two lines where a narrow tile would let it run into the next title
+    titles = [[title] if font.getlength(title) <= width - 4 else [f"{view}:", label], ["default"], ["octaves"]]
+    header = 14 * max(len(lines) for lines in titles)
+    canvas = Image.new("RGB", (3 * width + 20, height + header), (30, 30, 30))
     draw = ImageDraw.Draw(canvas)
-    for i, (tile, text) in enumerate(zip(tiles, (f"{view}: {label}", "default", "octaves"))):
-        canvas.paste(tile, (i * (width + 10), 14))
-        draw.text((i * (width + 10) + 2, 1), text, fill=(230, 230, 230))
+    for i, (tile, lines) in enumerate(zip(tiles, titles)):
+        canvas.paste(tile, (i * (width + 10), header))
+        for row, text in enumerate(lines):
+            draw.text((i * (width + 10) + 2, 1 + 14 * row), text, font=font, fill=(230, 230, 230))
     path.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(path, optimize=True)
 
