@@ -109,8 +109,8 @@ class RenderSettings:
     first quarter's paths disagree most), fewer where ``ms_paths`` runs out; the noise falls as
     1/sqrt(samples)."""
     ms_paths: int = 400_000
-    """``"path"``: the most paths per image (>= 1): a time budget (about a second here for a 1280 x 720 frame of
-    thick clouds, fig8's). Cells with cloud share it: min(ms_samples, ms_paths // cells with cloud) each on
+    """``"path"``: the most paths per image (>= 1): a time budget (about 1.5 s here for fig8's frame of thick
+    clouds at 1280 x 720). Cells with cloud share it: min(ms_samples, ms_paths // cells with cloud) each on
     average, at least one."""
     ms_pixels: int = 20000
     """``"path"``: the most multiple-scattering cells per image (>= 1): larger images trace one cell per block of
