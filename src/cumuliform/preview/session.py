@@ -80,7 +80,7 @@ rendered its last step in 0.84 s at 480 x 270, the same grid coarsened to 2 mill
 
 PREVIEW_SETTINGS = {"ms_paths": 50_000, "step_voxels": 1.0, "antialias": False}
 """What the preview trades for speed, against a frame's defaults (docs/preview.md): 50,000 multiple-scattering
-paths instead of a frame's 400,000 (its time budget, about a second on thick clouds whatever the picture's size;
+paths instead of a frame's 400,000 (its time budget, about 1.5 s on thick clouds whatever the picture's size;
 fig7a's last step at 480 x 270 kept its mean radiance, ratio 1.000, with 8.7 % relative RMSE of noise against
 the budget of then, 200,000), camera-ray steps of a voxel instead of half (0.2 % RMSE) and no adaptive
 anti-aliasing (5-7 % at the clouds' edges). fig7a's last step: 0.70 s with the defaults of then, 0.43 s with the

@@ -16,8 +16,9 @@ Two shadings share one integrator (emission-absorption along each camera ray, ac
     ``N = 1``, exact single scattering of the sun, and the sun's multiply scattered light is path-traced on cells
     of at most ``ms_pixels`` and added per pixel in proportion to its opacity (``cumuliform.render.scatter``;
     docs/rendering.md section 4.1). ``ms_model="octaves"``: the octave sum (Wrenninge et al., "Oz: The Great and
-    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering in the march instead. ``tau_up``/``tau_down``: optical depth straight up/down to the grid's
-    boundary; ``L_below``: the lit ground's radiance under the column (or the sky without a ground).
+    Volumetric", SIGGRAPH 2013 talk) approximates multiple scattering in the march instead.
+    ``tau_up``/``tau_down``: optical depth straight up/down to the grid's boundary; ``L_below``: the lit ground's
+    radiance under the column (or the sky without a ground).
 ``"paper"``
     Abdukadir et al. section 6.3: emission-absorption volume rendering with primary (single) scattering of light
     from one direction (the sun), voxels blended back to front. Implemented as the same integrator with: one
