@@ -696,15 +696,17 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
                   value: np.ndarray, noise: np.ndarray) -> list[np.ndarray]:
     """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares line
     of its window's values per unit opacity against the guide (the log of the march's radiance per unit opacity;
-    slope ridge MS_FILTER_RIDGE), read at the cell's own guide and kept within the values it combined (no
-    extrapolation past them: at a silhouette the line would reach beyond its data). The window has radius
+    slope ridge MS_FILTER_RIDGE, and shrunk by the cell's leverage, the squared offset of its guide from the
+    window's mean), read at the cell's own guide and kept within the values it combined (no extrapolation past
+    them: at a silhouette the line would reach beyond its data). The window has radius
     round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
     exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2) exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2
     (noise_p + noise_q)): cells whose march radiance differs much (a sunlit rim next to a shadowed body) or
     whose estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a line, not a
     weighted mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean
     needed a narrow window (sigma 1); the line takes a wider one (1.5) for less noise (docs/rendering.md
-    section 4.1). 0 where no opacity."""
+    section 4.1). Clear cells next to the cloud get their neighbours' value (the bilinear upsampling reads them);
+    0 where no cell in the window has opacity."""
     r = max(1, int(round(1.5 * sigma)))
     rows, cols = alpha.shape
     a = np.asarray(alpha, dtype=np.float64)
