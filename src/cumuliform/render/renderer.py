@@ -737,6 +737,7 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
             windows.append(window)
             weights.append(w)
     total = np.maximum(s_w, 1e-30)
+    combined = [w > 0.01 * total for w in weights]  # the neighbours whose values bound the fit, every channel's
     mean_x = s_x / total
     var_x = np.maximum(s_xx / total - mean_x**2, 0.0)
     out = []
@@ -744,8 +745,7 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
         mean_y = s_y[c] / total
         slope = (s_xy[c] / total - mean_x * mean_y) / (var_x + MS_FILTER_RIDGE + mean_x**2)
         lo, hi = np.full((rows, cols), np.inf), np.zeros((rows, cols))
-        for window, w in zip(windows, weights):
-            counts = w > 0.01 * total
+        for window, counts in zip(windows, combined):
             lo = np.where(counts, np.minimum(lo, py[window]), lo)
             hi = np.where(counts, np.maximum(hi, py[window]), hi)
         fit = np.clip(mean_y - slope * mean_x, np.minimum(lo, hi), hi)
