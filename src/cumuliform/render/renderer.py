@@ -593,13 +593,14 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     else:  # the unscaled medium: every vertex exact
         f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
     maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
+    clear = scatter.brick_clearance(maj)
     forward, right, true_up = camera.basis()
 
     def trace(samples: np.ndarray, stream: int) -> np.ndarray:
         sums = np.empty((rows, cols, 5))
-        scatter.ms_kernel(d, k, maj, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir, settings.albedo,
-                          settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s, g_forward_s,
-                          back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
+        scatter.ms_kernel(d, k, maj, clear, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir,
+                          settings.albedo, settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s,
+                          g_forward_s, back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
                           math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
                           settings.seed, stream, sun_weight, sums, env.physical, env.skyview, env.geo, below,
                           has_ground, env.ground_far)

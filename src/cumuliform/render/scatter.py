@@ -42,12 +42,13 @@ import math
 
 import numpy as np
 from numba import njit, prange
+from scipy import ndimage
 
 from cumuliform.render import sky_kernels as SK
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit, brick_max,
                                        spread_stride, sun_depth_at)
 
-__all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
+__all__ = ["brick_clearance", "brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
 
 MS_BRICK = 2
 """Edge (voxels) of the bricks whose majorants bound delta tracking. In thick clouds a brick that spans both the
@@ -91,6 +92,16 @@ def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) 
     f = 1.0 - lost * albedo
     g_star = (g_forward - peak) / (1.0 - peak) if peak < 1.0 else 0.0
     return f, albedo * (1.0 - lost) / f, g_star, back_weight / (1.0 - lost)
+
+
+def brick_clearance(maj: np.ndarray) -> np.ndarray:
+    """uint8 per brick: the Chebyshev distance (in bricks, at most 255) to the nearest brick whose majorant is
+    not 0; 0 there. A free flight crosses empty space in jumps of that many bricks, not brick by brick: fig5's
+    frame (small clouds far apart) took 8 % less time, the same paths (docs/rendering.md section 8)."""
+    occupied = maj > 0.0
+    if not occupied.any():
+        return np.full(maj.shape, 255, dtype=np.uint8)
+    return np.minimum(ndimage.distance_transform_cdt(~occupied, metric="chessboard"), 255).astype(np.uint8)
 
 
 def brick_majorant(density: np.ndarray, scale: float, brick: int) -> np.ndarray:
@@ -158,9 +169,11 @@ def _turn(dx, dy, dz, c, phi):
 
 
 @njit(cache=True, fastmath=True)
-def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, maj_scale, brick, origin, h, state):
+def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj_scale, brick, origin, h, state):
     """Delta tracking from o along d through the grid's box [lo, hi] against the brick majorants (times
-    ``maj_scale``): (t of the collision, or -1 if the ray leaves the box first, state)."""
+    ``maj_scale``): (t of the collision, or -1 if the ray leaves the box first, state). In an empty brick it
+    jumps ahead by the brick's ``clear`` distance (``brick_clearance``), not just to the brick's exit. ``d`` is a
+    unit vector."""
     nz, ny, nx = density.shape
     mz, my, mx = maj.shape
     inv_h = 1.0 / h
@@ -176,7 +189,9 @@ def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, maj_scale,
         t_exit = brick_exit(t, t_end, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-7 * h
         m = maj[bz, by, bx] * maj_scale
         if m <= 0.0:
-            t = t_exit
+            # every brick within Chebyshev distance clear - 1 of this one is empty, and a unit step moves the
+            # point by at most one unit along every axis
+            t = max(t_exit, t + (clear[bz, by, bx] - 1.0) * brick * h)
             continue
         while True:
             state, u = _uniform(state)
@@ -255,8 +270,8 @@ def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state
 
 
 @njit(cache=True, fastmath=True)
-def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, h, lo, hi, tau_p, perm, iperm, sp,
-             sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, physical,
+def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
+             sp, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, physical,
              skyview, geo, below, has_ground, ground_far, stack):
     """(multiply scattered sun radiance per unit irradiance, multiply scattered sky radiance r, g, b, state)
     along one camera ray (see the module docstring; the sky's only when ``physical``). ``stack`` (rows >= 1,
@@ -283,7 +298,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
             depth = int(stack[waiting, 7])
         scaled = depth >= DELTA_M_FROM
         k = f if scaled else 1.0
-        t, state = _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, k, brick, origin, h, state)
+        t, state = _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, clear, k, brick, origin, h,
+                                state)
         if t < 0.0:  # the path leaves the grid
             if physical and depth >= 1:
                 er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
@@ -303,8 +319,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
             # phase function's forward peak, where the next vertex falls) dominates views toward the sun
             for _ in range(SECOND_ORDER_SPLITS):
                 ex, ey, ez, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
-                t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, 1.0, brick, origin, h,
-                                         state)
+                t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, 1.0, brick,
+                                         origin, h, state)
                 if t2 >= 0.0:
                     ts = _sun_depth(ox + t2 * ex, oy + t2 * ey, oz + t2 * ez, tau_p, perm, iperm, sp, density, scale,
                                     origin, h)
@@ -354,7 +370,7 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, brick, origin, 
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back,
+def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back,
               back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right, true_up, tan_half,
               width, height, block, samples, seed, stream, sun_weight, out, physical, skyview, geo, below, has_ground,
               ground_far):
@@ -390,9 +406,9 @@ def ms_kernel(density, scale, maj, brick, origin, h, tau_p, perm, iperm, sp, sun
                 dz = forward[2] + xv * right[2] + yv * true_up[2]
                 n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
                 radiance, er, eg, eb, state = _ms_path(
-                    cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, brick,
-                    origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight, f,
-                    albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack)
+                    cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, clear,
+                    brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight,
+                    f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack)
                 v = sun_weight * radiance + (er + eg + eb) / 3.0
                 out[r, q, 0] += radiance
                 out[r, q, 1] += er
