@@ -17,6 +17,7 @@ view, size, spp and depth: each is computed once (minutes per half here).
 
     python benchmarks/bench_render.py --cache /work/scratch/light/refs          # everything
     python benchmarks/bench_render.py --only timing                              # fig5 timing only
+    python benchmarks/bench_render.py --only decomposition --cache DIR           # error = noise + bias, per view
 """
 
 from __future__ import annotations
@@ -194,6 +195,34 @@ def accuracy(args, variant: str) -> list[dict]:
     return rows
 
 
+def decomposition(args) -> list[dict]:
+    """Per view, the default image's error against the exact path tracer split into its own noise (two seeds'
+    difference) and what stays when seeds are averaged (bias: the filter's, the estimator's), with the filter
+    and without it: which of the two a change has to lower."""
+    from cumuliform.testing import cloud_error
+
+    rows = []
+    for scene, (density, grid) in make_volumes().items():
+        if args.scenes and scene not in args.scenes:
+            continue
+        for view, (camera, sun) in views(density, grid).items():
+            exact = exact_halves(Path(args.cache), scene, view, density, grid, camera, sun)
+            mask = cloud_mask(density, grid, camera)
+            mean = float((0.5 * (exact[0] + exact[1]))[mask].mean())
+            row = {"scene": scene, "view": view}
+            for label, settings in (("default", RenderSettings()), ("unfiltered", RenderSettings(ms_filter=0.0))):
+                images = [render(density, grid, camera, sun, None, None, settings=settings.replace(seed=seed))
+                          for seed in (0, 1)]
+                own = math.sqrt(float(np.mean((images[0] - images[1])[mask] ** 2)) / 2.0) / mean
+                pair = cloud_error(0.5 * (images[0] + images[1]), exact, mask)["corrected"]
+                row[label] = {"corrected": round(cloud_error(images[0], exact, mask)["corrected"], 4),
+                              "own_noise": round(own, 4),
+                              "bias": round(math.sqrt(max(pair**2 - own**2 / 2.0, 0.0)), 4)}
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    return rows
+
+
 def side_by_side(path: Path, view: str, halves: tuple[np.ndarray, np.ndarray], label: str, default: np.ndarray,
                  octaves: np.ndarray) -> None:
     """The reference, the default shading and the octaves next to each other (exposure 4, enlarged 2x)."""
@@ -323,7 +352,7 @@ def timing(repeat: int) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", default=os.path.expanduser("~/.cache/cumuliform/mitsuba-references"))
-    parser.add_argument("--only", choices=("timing", "accuracy", "antialiasing"), default=None)
+    parser.add_argument("--only", choices=("timing", "accuracy", "antialiasing", "decomposition"), default=None)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--no-equal-error", dest="equal_error", action="store_false")
     parser.add_argument("--cached-only", action="store_true", help="skip views whose Mitsuba halves are not cached")
@@ -341,6 +370,8 @@ def main() -> int:
         result["fig5_1280x720"] = timing(args.repeat)
     if args.only in (None, "antialiasing"):
         result["antialiasing_fig5_160x90"] = antialiasing(args.repeat)
+    if args.only == "decomposition":  # not part of a full run: it measures where the error is, not a goal
+        result["decomposition"] = decomposition(args)
     if args.only in (None, "accuracy"):
         variant = choose_variant()
         rows = accuracy(args, variant)
