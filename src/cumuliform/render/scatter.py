@@ -23,10 +23,11 @@ Estimator, per camera path (backward from the camera, sun only):
   A weight window keeps the path weight times the light still to be found near ``1 / WINDOW``: Russian roulette
   below it, splitting above it (the copies wait on a small stack).
 
-Free flights are delta tracking against per-brick majorants (``brick_majorant``); the sun's optical depth at a
-vertex is the march's (``kernels.sun_depth_at``). Every cell of every pass has its own random stream, seeded from
-(seed, pass, cell): the image does not depend on the thread count. The kernel returns sums and sums of squares
-per cell, so that the renderer can spend a second pass where the first one's paths disagree.
+Free flights are delta tracking against per-brick majorants (``brick_majorant``), crossing empty bricks in jumps
+(``brick_clearance``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
+of every pass has its own random stream, seeded from (seed, pass, cell): the image does not depend on the thread
+count. The kernel returns sums and sums of squares per cell, so that the renderer can spend a second pass where
+the first one's paths disagree.
 
 Under the physical sky (``physical``) a path that leaves the grid after any vertex also brings the light it
 finds there (RGB): the sky view's radiance in its direction, or the lit ground's (``below``, the radiance under
@@ -408,7 +409,8 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                 radiance, er, eg, eb, state = _ms_path(
                     cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, clear,
                     brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight,
-                    f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack)
+                    f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far,
+                    stack)
                 v = sun_weight * radiance + (er + eg + eb) / 3.0
                 out[r, q, 0] += radiance
                 out[r, q, 1] += er
