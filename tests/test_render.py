@@ -674,10 +674,10 @@ def test_delta_m_walk_agrees_with_the_exact_estimator():
 
 
 def test_mis_directions_estimate_the_second_order_phase_product():
-    """The first vertex's directions, drawn half from the phase function around the view and half around the sun
-    (one-sample MIS): the mean of weight x phase(sun . e) equals the integral of phase(d . e) phase(s . e) over the
-    sphere (quadrature), with every weight at most 2."""
-    from cumuliform.render.scatter import _mis_direction, _phase, _seed
+    """The first vertex's directions, drawn from the phase function around the view or around the sun (one-sample
+    MIS): the mean of weight x phase(sun . e) equals the integral of phase(d . e) phase(s . e) over the sphere
+    (quadrature), with every weight at most 1 / VIEW_LOBE_SHARE."""
+    from cumuliform.render.scatter import VIEW_LOBE_SHARE, _mis_direction, _phase, _seed
 
     gf, gb, w = 0.8, -0.3, 0.2
     d = np.array([0.0, 1.0, 0.0])
@@ -704,7 +704,7 @@ def test_mis_directions_estimate_the_second_order_phase_product():
     integral = float((two_lobe_hg(cd, gf, gb, w) * two_lobe_hg(cs, gf, gb, w) * np.sin(t)).sum()
                      * (math.pi / 1200) * (2 * math.pi / 600))
     assert total / n == pytest.approx(integral, rel=0.02)
-    assert worst <= 2.0 + 1e-9
+    assert worst <= 1.0 / VIEW_LOBE_SHARE + 1e-9
 
 
 def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():

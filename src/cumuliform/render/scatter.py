@@ -6,9 +6,9 @@ image of at most ``ms_pixels`` pixels; docs/rendering.md section 4 has the measu
 Estimator, per camera path (backward from the camera, sun only):
 
 * vertex 0: the first collision along the camera ray (delta tracking in the true medium). Its sun term is single
-  scattering, which the march computes exactly, so it adds nothing here. The direction out of it is drawn half
-  the time from the phase function around the view and half the time around the sun (one-sample MIS: the
-  second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more second-order estimates are
+  scattering, which the march computes exactly, so it adds nothing here. The direction out of it is drawn from
+  the phase function around the view with probability ``VIEW_LOBE_SHARE``, else around the sun (one-sample MIS:
+  the second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more second-order estimates are
   made from it.
 * vertex 1: collision in the true medium; next-event estimation toward the sun with the true phase function and
   the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
@@ -59,6 +59,11 @@ slower on fig5's; 3 was in between, 8 slower still (docs/rendering.md section 8)
 
 MAX_DEPTH = 1024
 """Longest path (vertices); with albedo 0.99 and roulette, practically unbounded."""
+
+VIEW_LOBE_SHARE = 0.7
+"""How often the first vertex's direction is drawn around the view rather than around the sun. Over four seeds
+0.7 was 0.05-0.7 points better than 0.5 on every one of the nine accuracy views (fig6 toward the sun 20.5 ->
+19.8 %); 0.3 was worse on six, 0.85 worse from below (docs/rendering.md section 4.1)."""
 
 SECOND_ORDER_SPLITS = 1
 """Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
@@ -256,18 +261,18 @@ def _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state):
 
 @njit(cache=True, fastmath=True, inline="always")
 def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state):
-    """(ex, ey, ez, w, state): a direction out of a vertex reached along d, drawn half the time from the phase
-    function around d and half the time from the phase function around the sun's direction s (one-sample MIS,
-    balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 2, and ``phase(s.e)`` is the second order's phase
-    factor at the next vertex."""
+    """(ex, ey, ez, w, state): a direction out of a vertex reached along d, drawn from the phase function around
+    d with probability VIEW_LOBE_SHARE, else from the phase function around the sun's direction s (one-sample
+    MIS, balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 1 / VIEW_LOBE_SHARE, and ``phase(s.e)`` is the
+    second order's phase factor at the next vertex."""
     state, u = _uniform(state)
-    if u < 0.5:
+    if u < VIEW_LOBE_SHARE:
         ex, ey, ez, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
     else:
         ex, ey, ez, state = _phase_direction(sx, sy, sz, g_forward, g_back, back_weight, state)
     pa = _phase(ex * dx + ey * dy + ez * dz, g_forward, g_back, back_weight)
     pb = _phase(ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
-    return ex, ey, ez, 2.0 * pa / (pa + pb), state
+    return ex, ey, ez, pa / (VIEW_LOBE_SHARE * pa + (1.0 - VIEW_LOBE_SHARE) * pb), state
 
 
 @njit(cache=True, fastmath=True)
