@@ -780,6 +780,25 @@ def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data
     assert (fit[:, :6] >= 1.0 - 1e-6).all()
 
 
+def test_the_multiple_scattering_filter_follows_the_light_across_a_silhouettes_opacity(monkeypatch):
+    """At a silhouette the march's radiance per unit opacity (the guide) can stay the same while the multiple
+    scattering per unit opacity changes with the opacity (a thin edge lit through). The filter's second regressor,
+    the opacity, keeps that ramp; a fit against the guide alone (the opacity's ridge made huge) pulls the thin
+    outer cells toward the opaque ones."""
+    import cumuliform.render.renderer as renderer
+
+    rows, cols = 10, 10
+    alpha = np.tile(np.concatenate([np.linspace(0.1, 1.0, 4), np.ones(6)]), (rows, 1))  # a 4-cell silhouette
+    guide = np.zeros((rows, cols))
+    per_alpha = 3.0 - 2.0 * alpha  # brighter per unit opacity where the cloud is thin
+    noisy = np.full((rows, cols), 1.0)  # estimates this far apart still mix
+    (fit,) = renderer._local_linear([alpha * per_alpha], alpha, guide, 1.5, per_alpha, noisy)
+    np.testing.assert_allclose(fit, per_alpha, rtol=0.035)  # the opacity's ridge leaves 3 % at the outer cell
+    monkeypatch.setattr(renderer, "MS_FILTER_OPACITY_RIDGE", 1e9)
+    (flat,) = renderer._local_linear([alpha * per_alpha], alpha, guide, 1.5, per_alpha, noisy)
+    assert (flat[:, 0] / per_alpha[:, 0] < 0.8).all() and (flat[:, 3] / per_alpha[:, 3] > 1.1).all()
+
+
 def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():
     """The compiled loops' order (``kernels.spread_stride``): a permutation of 0..n-1 whose first and second halves
     (what two threads get) each take about half of any band of rows, such as a frame's cloudy ones."""

@@ -67,6 +67,13 @@ on the validation side view against 7 % with 2; 3 and 4 blur the rims toward the
 MS_FILTER_RIDGE = 0.1
 """Ridge added to the variance of the guide in the filter's slope (squared natural log): a window whose march
 radiance barely varies fits a mean, not a line through its noise (0.01 and 0.1 measured the same)."""
+MS_FILTER_OPACITY_RIDGE = 0.005
+"""Ridge added to the variance of the opacity, the filter's second regressor: inside a cloud the opacity is 1
+everywhere and the term drops out; at a silhouette the fit follows how the light per unit opacity changes with
+it, where a fit against the guide alone blurred the rims by about a pixel (averaged over four seeds, the nine
+accuracy views 10.48 -> 9.78 % against the exact path tracer, every one lower; ridge 0 was better on six views
+but 0.3 points worse on fig6's side view; the log of the opacity instead was 9.95 %; docs/rendering.md
+section 4.1)."""
 ANTIALIAS_FINE = 4
 """Rays per axis of the anti-aliasing's second level, where the first level's 2 x 2 rays changed a pixel most."""
 ANTIALIAS_SUPERSAMPLE = 2
@@ -121,7 +128,8 @@ class RenderSettings:
     the validation views); False: the exact estimator (a reference)."""
     ms_filter: float = 1.5
     """``"path"``: standard deviation (cells) of the spatial weight of the filter that smooths the multiple
-    scattering per unit opacity (a local line against the march's radiance, ``_local_linear``; 0: none; 0..8)."""
+    scattering per unit opacity (a local plane against the march's radiance and the opacity, ``_local_linear``;
+    0: none; 0..8)."""
     octaves: int = 8
     """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
     tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
@@ -575,9 +583,9 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
                  alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
-    of n x n pixels, smoothed per unit opacity by local lines against the march's (noise-free) radiance per unit
-    opacity (``_local_linear``), then per pixel its opacity times the bilinear interpolation of the cells'
-    radiance per unit opacity (so the light keeps the silhouette of the full-resolution march). Under the
+    of n x n pixels, smoothed per unit opacity by local planes against the march's (noise-free) radiance per unit
+    opacity and the opacity (``_local_linear``), then per pixel its opacity times the bilinear interpolation of
+    the cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march). Under the
     physical sky also the multiply scattered sky and ground light (height, width, 3), filtered the same way;
     else None."""
     height, width = alpha.shape
@@ -695,19 +703,22 @@ def _box3(a: np.ndarray) -> np.ndarray:
 
 def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
                   value: np.ndarray, noise: np.ndarray) -> list[np.ndarray]:
-    """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares line
-    of its window's values per unit opacity against the guide (the log of the march's radiance per unit opacity;
-    slope ridge MS_FILTER_RIDGE, and shrunk by the cell's leverage, the squared offset of its guide from the
-    window's mean), read at the cell's own guide and kept within the values it combined (no extrapolation past
-    them: at a silhouette the line would reach beyond its data). The window has radius
+    """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares plane
+    of its window's values per unit opacity against the guide (the log of the march's radiance per unit opacity)
+    and the opacity, read at the cell's own guide and opacity and kept within the values it combined (no
+    extrapolation past them: at a silhouette the plane would reach beyond its data). Each slope has a ridge
+    (MS_FILTER_RIDGE, MS_FILTER_OPACITY_RIDGE); the guide's is also shrunk by the cell's leverage, the squared
+    offset of its own guide from the window's mean (the opacity's is not: a silhouette's outermost cell has
+    neighbours on one side only, and the shrink left it 6 % dark on a linear ramp). The window has radius
     round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
     exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2) exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2
-    (noise_p + noise_q)): cells whose march radiance differs much (a sunlit rim next to a shadowed body) or
-    whose estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a line, not a
-    weighted mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean
-    needed a narrow window (sigma 1); the line takes a wider one (1.5) for less noise (docs/rendering.md
-    section 4.1). Clear cells next to the cloud get their neighbours' value (the bilinear upsampling reads them);
-    0 where no cell in the window has opacity."""
+    (noise_p + noise_q)): cells whose march radiance differs
+    much (a sunlit rim next to a shadowed body) or whose estimates differ by more than their noise (a bright rim
+    one cell wide) barely mix. Why a fit, not a weighted mean: inside the window the light follows the march's
+    radiance, which a mean blurs, so the mean needed a narrow window (sigma 1); the fit takes a wider one (1.5)
+    for less noise; the opacity regressor keeps the silhouettes' rims sharp (docs/rendering.md section 4.1).
+    Clear cells next to the cloud get their neighbours' value (the bilinear upsampling reads them); 0 where no
+    cell in the window has opacity."""
     r = max(1, int(round(1.5 * sigma)))
     rows, cols = alpha.shape
     a = np.asarray(alpha, dtype=np.float64)
@@ -717,9 +728,9 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
                                              np.asarray(noise, dtype=np.float64)))
     pys = [np.pad(y, r) for y in ys]
     windows, weights = [], []
-    s_w, s_x, s_xx = np.zeros((rows, cols)), np.zeros((rows, cols)), np.zeros((rows, cols))
-    s_y = [np.zeros((rows, cols)) for _ in ys]
-    s_xy = [np.zeros((rows, cols)) for _ in ys]
+    # weighted sums of 1, the offsets (guide: g, opacity: o) from the cell's own, their products, and the values
+    s_w, s_g, s_o, s_gg, s_oo, s_go = (np.zeros((rows, cols)) for _ in range(6))
+    s_y, s_gy, s_oy = ([np.zeros((rows, cols)) for _ in ys] for _ in range(3))
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
@@ -728,28 +739,41 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
             if dy or dx:
                 w = w * np.exp(-0.5 * (pv[window] - value) ** 2
                                / (MS_FILTER_KAPPA**2 * (pn[window] + noise) + 1e-30))
-            dxg = px[window] - x
+            dg = px[window] - x
+            do = pa[window] - a
             s_w += w
-            s_x += w * dxg
-            s_xx += w * dxg * dxg
+            s_g += w * dg
+            s_o += w * do
+            s_gg += w * dg * dg
+            s_oo += w * do * do
+            s_go += w * dg * do
             for c, py in enumerate(pys):
                 s_y[c] += w * py[window]
-                s_xy[c] += w * dxg * py[window]
+                s_gy[c] += w * dg * py[window]
+                s_oy[c] += w * do * py[window]
             windows.append(window)
             weights.append(w)
     total = np.maximum(s_w, 1e-30)
     combined = [w > 0.01 * total for w in weights]  # the neighbours whose values bound the fit, every channel's
-    mean_x = s_x / total
-    var_x = np.maximum(s_xx / total - mean_x**2, 0.0)
+    mean_g, mean_o = s_g / total, s_o / total
+    # the 2 x 2 normal equations of the slopes: covariances, each diagonal plus its ridge (the guide's also its
+    # leverage)
+    c_gg = np.maximum(s_gg / total - mean_g**2, 0.0) + MS_FILTER_RIDGE + mean_g**2
+    c_oo = np.maximum(s_oo / total - mean_o**2, 0.0) + MS_FILTER_OPACITY_RIDGE
+    c_go = s_go / total - mean_g * mean_o
+    det = c_gg * c_oo - c_go**2
     out = []
     for c, py in enumerate(pys):
         mean_y = s_y[c] / total
-        slope = (s_xy[c] / total - mean_x * mean_y) / (var_x + MS_FILTER_RIDGE + mean_x**2)
+        b_g = s_gy[c] / total - mean_g * mean_y
+        b_o = s_oy[c] / total - mean_o * mean_y
+        slope_g = (c_oo * b_g - c_go * b_o) / det
+        slope_o = (c_gg * b_o - c_go * b_g) / det
         lo, hi = np.full((rows, cols), np.inf), np.zeros((rows, cols))
         for window, counts in zip(windows, combined):
             lo = np.where(counts, np.minimum(lo, py[window]), lo)
             hi = np.where(counts, np.maximum(hi, py[window]), hi)
-        fit = np.clip(mean_y - slope * mean_x, np.minimum(lo, hi), hi)
+        fit = np.clip(mean_y - slope_g * mean_g - slope_o * mean_o, np.minimum(lo, hi), hi)
         out.append(np.where(s_w > 1e-9, fit, 0.0).astype(np.float32))
     return out
 
