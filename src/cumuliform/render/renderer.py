@@ -712,13 +712,12 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     neighbours on one side only, and the shrink left it 6 % dark on a linear ramp). The window has radius
     round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
     exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2) exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2
-    (noise_p + noise_q)): cells whose march radiance differs
-    much (a sunlit rim next to a shadowed body) or whose estimates differ by more than their noise (a bright rim
-    one cell wide) barely mix. Why a fit, not a weighted mean: inside the window the light follows the march's
-    radiance, which a mean blurs, so the mean needed a narrow window (sigma 1); the fit takes a wider one (1.5)
-    for less noise; the opacity regressor keeps the silhouettes' rims sharp (docs/rendering.md section 4.1).
-    Clear cells next to the cloud get their neighbours' value (the bilinear upsampling reads them); 0 where no
-    cell in the window has opacity."""
+    (noise_p + noise_q)): cells whose march radiance differs much (a sunlit rim next to a shadowed body) or whose
+    estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a fit, not a weighted
+    mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean needed a
+    narrow window (sigma 1); the fit takes a wider one (1.5) for less noise; the opacity regressor keeps the
+    silhouettes' rims sharp (docs/rendering.md section 4.1). Clear cells next to the cloud get their neighbours'
+    value (the bilinear upsampling reads them); 0 where no cell in the window has opacity."""
     r = max(1, int(round(1.5 * sigma)))
     rows, cols = alpha.shape
     a = np.asarray(alpha, dtype=np.float64)
