@@ -799,6 +799,43 @@ def test_the_multiple_scattering_filter_follows_the_light_across_a_silhouettes_o
     assert (flat[:, 0] / per_alpha[:, 0] < 0.8).all() and (flat[:, 3] / per_alpha[:, 3] > 1.1).all()
 
 
+def test_the_filter_gets_the_second_order_apart_and_a_guide_to_the_diffuse_light(monkeypatch):
+    """The path tracer sums each path's second order apart, and the filter smooths it apart from the rest: in an
+    optically thin cloud the second order is most of the multiply scattered light, in a thick one a minority. The
+    rest's guide, the log of the weight window's importance at the paths' second vertices, is higher on the side
+    of the cloud the sun lights: mirroring the sun mirrors where the guide is high."""
+    import cumuliform.render.renderer as renderer
+
+    calls = []
+    original = renderer._local_linear
+
+    def spy(channels, alpha, guide, *args, **kwargs):
+        calls.append(([np.array(c) for c in channels], np.array(guide)))
+        return original(channels, alpha, guide, *args, **kwargs)
+
+    monkeypatch.setattr(renderer, "_local_linear", spy)
+    d = blobs(centres=((0.5, 0.5, 0.5, 0.35, 1e-3),))
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 32, 24, density=d)
+
+    def parts(density, sun):
+        calls.clear()
+        render(density, grid, camera, sun, settings=RenderSettings(antialias=False, ms_samples=64))
+        ((second,), _), (rest, guide) = calls
+        return float(second.sum() / (second.sum() + rest[0].sum())), guide
+
+    assert parts(0.01 * d, Sun())[0] > 0.8
+    assert parts(d, Sun())[0] < 0.5
+    cols = np.arange(camera.width)
+    tilt = []
+    for x in (1.0, -1.0):
+        _, guide = parts(d, Sun(direction=(x, 0.0, 0.3)))
+        lit = guide > np.log(renderer.MS_FILTER_IMPORTANCE_FLOOR) + 1e-6
+        weight = np.where(lit, guide - guide[lit].min(), 0.0)
+        tilt.append(float((weight * cols).sum() / weight.sum() - (lit * cols).sum() / lit.sum()))
+    assert tilt[0] * tilt[1] < 0.0 and min(abs(t) for t in tilt) > 0.5
+
+
 def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():
     """The compiled loops' order (``kernels.spread_stride``): a permutation of 0..n-1 whose first and second halves
     (what two threads get) each take about half of any band of rows, such as a frame's cloudy ones."""

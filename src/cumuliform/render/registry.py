@@ -29,7 +29,7 @@ class Renderer:
     and tone-mapped images; optical depths towards the sun and up, a reordered density; under the physical sky 24
     bytes a pixel more for the haze and sun tints; the multiple scattering's filter keeps its window's weights and
     sums on up to one cell a pixel: its plane's second regressor added 22 bytes a pixel at 320 x 180, whose cells
-    are 2 x 2 pixels)."""
+    are 2 x 2 pixels, and filtering the second order apart from the rest 6 more)."""
     bytes_per_voxel: int
 
     def memory(self, pixels: int, voxels: int) -> int:
@@ -52,6 +52,6 @@ def _mitsuba(density, grid, camera, lights, params, threads, seed) -> np.ndarray
 
 
 RENDERERS: dict[str, Renderer] = {
-    "builtin": Renderer("builtin", _builtin, 200, 12),
-    "mitsuba": Renderer("mitsuba", _mitsuba, 200, 12),  # Mitsuba's own memory is its own; ours is the same scratch
+    "builtin": Renderer("builtin", _builtin, 220, 12),
+    "mitsuba": Renderer("mitsuba", _mitsuba, 220, 12),  # Mitsuba's own memory is its own; ours is the same scratch
 }

@@ -62,11 +62,31 @@ MS_MODELS = ("path", "octaves")
 MS_FILTER_RANGE = 2.0
 """Range (natural log of the march's radiance per unit opacity) of the multiple-scattering filter's guide."""
 MS_FILTER_KAPPA = 2.0
-"""How many standard deviations of their noise two cells' estimates may differ by and still mix (1: 10 % error
-on the validation side view against 7 % with 2; 3 and 4 blur the rims toward the sun again)."""
+"""How many standard deviations of their noise two cells' estimates may differ by and still mix, in the second
+order's filter (measured on the whole multiple scattering, before it was split: 1 gave 10 % error on the
+validation side view against 7 % with 2; 3 and 4 blurred the rims toward the sun again)."""
 MS_FILTER_RIDGE = 0.1
 """Ridge added to the variance of the guide in the filter's slope (squared natural log): a window whose march
 radiance barely varies fits a mean, not a line through its noise (0.01 and 0.1 measured the same)."""
+MS_FILTER_SECOND = 2.0 / 3.0
+"""The second order's spatial sigma, as a share of ``ms_filter``. The second order and the higher orders are
+filtered apart. The second carries the rims' sharp light and little noise (1-7 % of the image's mean on the nine
+accuracy views, unfiltered); the orders from the third on carry nearly all of it (13-24 %), in smooth light.
+Filtered together, one noise term served both: the bodies' diffuse light mixed too little, and its noise blurred
+the rims (docs/rendering.md section 4.1: four seeds, nine views, 9.78 -> 8.72 % against the exact path tracer,
+with the rest's own guide)."""
+MS_FILTER_REST_RANGE = 0.5
+"""Range (natural log) of the rest's guide, the weight window's importance at the second vertex: how deep the
+paths' second vertices lie toward the sun, which the diffuse light follows (1: 8.81 %, 2: 8.84 %, 0.5: 8.77 %
+with the guide's ridge 0.1)."""
+MS_FILTER_REST_RIDGE = 0.02
+"""Ridge on the rest's guide slope (0.1: 8.77 %, 0.005: 8.74 %, 0.02: 8.72 %)."""
+MS_FILTER_REST_KAPPA = 2.5
+"""The noise term's scale for the rest, whose noise is larger and whose light smoother than the second order's
+(with the guide's range 1 and ridge 0.1: 2 9.06 %, 2.5 8.81 %; with today's, 3: 8.66 %, but fig6 toward the sun
+17.4 -> 17.8 %, the worst view worse)."""
+MS_FILTER_IMPORTANCE_FLOOR = 1e-4
+"""Least importance in the rest's guide (cells no path's second vertex reached, 0 there)."""
 MS_FILTER_OPACITY_RIDGE = 0.005
 """Ridge added to the variance of the opacity, the filter's second regressor: inside a cloud the opacity is 1
 everywhere and the term drops out; at a silhouette the fit follows how the light per unit opacity changes with
@@ -583,11 +603,12 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
                  alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
-    of n x n pixels, smoothed per unit opacity by local planes against the march's (noise-free) radiance per unit
-    opacity and the opacity (``_local_linear``), then per pixel its opacity times the bilinear interpolation of
-    the cells' radiance per unit opacity (so the light keeps the silhouette of the full-resolution march). Under the
-    physical sky also the multiply scattered sky and ground light (height, width, 3), filtered the same way;
-    else None."""
+    of n x n pixels, smoothed per unit opacity by local planes against a guide and the opacity (``_local_linear``:
+    the second order against the march's noise-free radiance per unit opacity, the rest against the weight
+    window's importance at the paths' second vertices), then per pixel its opacity times the bilinear
+    interpolation of the cells' radiance per unit opacity (so the light keeps the silhouette of the
+    full-resolution march). Under the physical sky also the multiply scattered sky and ground light (height,
+    width, 3), filtered with the rest; else None."""
     height, width = alpha.shape
     block = max(1, math.ceil(math.sqrt(width * height / settings.ms_pixels)))
     rows, cols = -(-height // block), -(-width // block)
@@ -605,7 +626,7 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     forward, right, true_up = camera.basis()
 
     def trace(samples: np.ndarray, stream: int) -> np.ndarray:
-        sums = np.empty((rows, cols, 5))
+        sums = np.empty((rows, cols, 10))
         scatter.ms_kernel(d, k, maj, clear, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir,
                           settings.albedo, settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s,
                           g_forward_s, back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
@@ -636,12 +657,26 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
             guide = np.log(np.maximum(cell_lum / np.maximum(cell_alpha, 1e-6), floor))
         else:
             guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
-        # the cells' value per unit opacity and the variance of its estimate (pooled over 3 x 3 cells)
+        # the second order and the rest apart, each with its value per unit opacity and the variance of its
+        # estimate (pooled over 3 x 3 cells)
         count = n[..., 0].astype(np.float64)
-        mean, var = _path_moments(total, count, sun_weight)
-        pooled = _box3(var / count) / np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
         safe = np.maximum(cell_alpha, 1e-6)
-        per_alpha = _local_linear(channels, cell_alpha, guide, settings.ms_filter, mean / safe, pooled / safe**2)
+        occupied_cells = np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
+
+        def moments(mean: np.ndarray, squares: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            var = np.maximum(squares / count - mean**2, 0.0)
+            return mean / safe, _box3(var / count) / occupied_cells / safe**2
+
+        mean = _path_moments(total, count, sun_weight)[0]
+        second_mean = sun_weight * total[..., 5] / count
+        second = (total[..., 5] / n[..., 0]).astype(np.float32)
+        second_filtered = _local_linear([second], cell_alpha, guide, MS_FILTER_SECOND * settings.ms_filter,
+                                        *moments(second_mean, total[..., 6]))
+        importance = np.log(np.maximum(total[..., 8] / np.maximum(total[..., 9], 1.0), MS_FILTER_IMPORTANCE_FLOOR))
+        rest = _local_linear([ms - second] + channels[1:], cell_alpha, importance, settings.ms_filter,
+                             *moments(mean - second_mean, total[..., 7]), kappa=MS_FILTER_REST_KAPPA,
+                             guide_range=MS_FILTER_REST_RANGE, ridge=MS_FILTER_REST_RIDGE)
+        per_alpha = [second_filtered[0] + rest[0]] + rest[1:]
     else:
         per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
     if block == 1:
@@ -702,17 +737,19 @@ def _box3(a: np.ndarray) -> np.ndarray:
 
 
 def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
-                  value: np.ndarray, noise: np.ndarray) -> list[np.ndarray]:
+                  value: np.ndarray, noise: np.ndarray, kappa: float = MS_FILTER_KAPPA,
+                  guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE) -> list[np.ndarray]:
     """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares plane
-    of its window's values per unit opacity against the guide (the log of the march's radiance per unit opacity)
-    and the opacity, read at the cell's own guide and opacity and kept within the values it combined (no
-    extrapolation past them: at a silhouette the plane would reach beyond its data). Each slope has a ridge
-    (MS_FILTER_RIDGE, MS_FILTER_OPACITY_RIDGE); the guide's is also shrunk by the cell's leverage, the squared
-    offset of its own guide from the window's mean (the opacity's is not: a silhouette's outermost cell has
-    neighbours on one side only, and the shrink left it 6 % dark on a linear ramp). The window has radius
+    of its window's values per unit opacity against the guide (a log: of the march's radiance per unit opacity
+    for the second order, of the weight window's importance for the rest) and the opacity, read at the cell's own
+    guide and opacity and kept within the values it combined (no extrapolation past them: at a silhouette the
+    plane would reach beyond its data). Each slope has a ridge (``ridge``, MS_FILTER_OPACITY_RIDGE); the guide's
+    is also shrunk by the cell's leverage, the squared offset of its own guide from the window's mean (the
+    opacity's is not: a silhouette's outermost cell has neighbours on one side only, and the shrink left it 6 %
+    dark on a linear ramp). The window has radius
     round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
-    exp(-(guide_p - guide_q)^2 / 2 MS_FILTER_RANGE^2) exp(-(value_p - value_q)^2 / 2 MS_FILTER_KAPPA^2
-    (noise_p + noise_q)): cells whose march radiance differs much (a sunlit rim next to a shadowed body) or whose
+    exp(-(guide_p - guide_q)^2 / 2 guide_range^2) exp(-(value_p - value_q)^2 / 2 kappa^2
+    (noise_p + noise_q)): cells whose guides differ much (a sunlit rim next to a shadowed body) or whose
     estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a fit, not a weighted
     mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean needed a
     narrow window (sigma 1); the fit takes a wider one (1.5) for less noise; the opacity regressor keeps the
@@ -734,10 +771,10 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
         for dx in range(-r, r + 1):
             window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
             w = pa[window] * math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
-                -0.5 * ((px[window] - x) / MS_FILTER_RANGE) ** 2)
+                -0.5 * ((px[window] - x) / guide_range) ** 2)
             if dy or dx:
                 w = w * np.exp(-0.5 * (pv[window] - value) ** 2
-                               / (MS_FILTER_KAPPA**2 * (pn[window] + noise) + 1e-30))
+                               / (kappa**2 * (pn[window] + noise) + 1e-30))
             dg = px[window] - x
             do = pa[window] - a
             s_w += w
@@ -757,7 +794,7 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     mean_g, mean_o = s_g / total, s_o / total
     # the 2 x 2 normal equations of the slopes: covariances, each diagonal plus its ridge (the guide's also its
     # leverage)
-    c_gg = np.maximum(s_gg / total - mean_g**2, 0.0) + MS_FILTER_RIDGE + mean_g**2
+    c_gg = np.maximum(s_gg / total - mean_g**2, 0.0) + ridge + mean_g**2
     c_oo = np.maximum(s_oo / total - mean_o**2, 0.0) + MS_FILTER_OPACITY_RIDGE
     c_go = s_go / total - mean_g * mean_o
     det = c_gg * c_oo - c_go**2

@@ -275,11 +275,30 @@ def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state
     return ex, ey, ez, pa / (VIEW_LOBE_SHARE * pa + (1.0 - VIEW_LOBE_SHARE) * pb), state
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _sun_transmittance(depth, f, ts):
+    """The sun's transmittance in a vertex's next-event estimate, for the vertex ``depth`` (0: the first
+    collision) at the sun's optical depth ``ts``: the scaled medium's ``exp(-f ts)`` from the vertex before the
+    scaled walk on (that vertex sees the forward peak of the higher orders as unscattered light), the true one
+    before. The second-order splits use it too: with a transmittance of their own, a later ``DELTA_M_FROM``
+    counted the forward peak twice."""
+    return math.exp(-(f if depth >= DELTA_M_FROM - 1 else 1.0) * ts)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _importance(f, ts):
+    """The diffuse light a walk from a vertex at the sun's optical depth ``ts`` can still find, relative to a
+    lit one: ``1 / (1 + f ts / 2)``. The weight window keeps the path weight times it near ``1 / WINDOW``; at the
+    second vertex it is also the filter's guide for the orders from the third on."""
+    return 1.0 / (1.0 + 0.5 * f * ts)
+
+
 @njit(cache=True, fastmath=True)
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
              sp, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, physical,
              skyview, geo, below, has_ground, ground_far, stack):
-    """(multiply scattered sun radiance per unit irradiance, multiply scattered sky radiance r, g, b, state)
+    """(multiply scattered sun radiance per unit irradiance, its second order alone, the weight window's
+    importance at the second vertex (-1 if the path has none), multiply scattered sky radiance r, g, b, state)
     along one camera ray (see the module docstring; the sky's only when ``physical``). ``stack`` (rows >= 1,
     8) holds the split copies waiting to be walked."""
     sx = sun_dir[0]
@@ -287,6 +306,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
     sz = sun_dir[2]
     share = 1.0 / (SECOND_ORDER_SPLITS + 1)
     radiance = 0.0
+    second = 0.0
+    importance = -1.0
     sky_r = 0.0
     sky_g = 0.0
     sky_b = 0.0
@@ -330,23 +351,30 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                 if t2 >= 0.0:
                     ts = _sun_depth(ox + t2 * ex, oy + t2 * ey, oz + t2 * ez, tau_p, perm, iperm, sp, density, scale,
                                     origin, h)
-                    radiance += share * weight * w * albedo * math.exp(-f * ts) * _phase(
+                    e = share * weight * w * albedo * _sun_transmittance(1, f, ts) * _phase(
                         ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
+                    radiance += e
+                    second += e
             dx, dy, dz, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
             weight *= w
             depth = 1
             continue
         ts = _sun_depth(ox, oy, oz, tau_p, perm, iperm, sp, density, scale, origin, h)
-        sun = math.exp(-(f if depth >= DELTA_M_FROM - 1 else 1.0) * ts)
+        sun = _sun_transmittance(depth, f, ts)
+        if depth == 1:
+            importance = _importance(f, ts)
         if not scaled:
             weight *= albedo
-            radiance += (share if depth == 1 else 1.0) * weight * sun * _phase(c, g_forward, g_back, back_weight)
+            e = (share if depth == 1 else 1.0) * weight * sun * _phase(c, g_forward, g_back, back_weight)
+            radiance += e
+            if depth == 1:
+                second += e
         else:
             weight *= albedo_s
             radiance += weight * sun * _phase(c, g_forward_s, g_back, back_weight_s)
             # weight window: the path weight times the light a walk from here can still find, ~ the diffuse light
             # at the sun's optical depth ts, 1 / (1 + f ts / 2); roulette below 1/WINDOW, split above 2/WINDOW
-            q = WINDOW * weight / (1.0 + 0.5 * f * ts)
+            q = WINDOW * weight * _importance(f, ts)
             if q < 1.0:
                 state, u = _uniform(state)
                 if u >= q:
@@ -372,7 +400,7 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
         else:
             dx, dy, dz, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
         depth += 1
-    return radiance, sky_r, sky_g, sky_b, state
+    return radiance, second, importance, sky_r, sky_g, sky_b, state
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -381,10 +409,13 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
               width, height, block, samples, seed, stream, sun_weight, out, physical, skyview, geo, below, has_ground,
               ground_far):
     """Sums over ``samples[r, q]`` paths per cell through uniformly random points of its block of ``block`` x
-    ``block`` image pixels (clipped at the image's edge), float64 ``out`` (rows, cols, 5): the multiply scattered
-    sun radiance per unit irradiance, the multiply scattered sky and ground light r, g, b (``physical`` only, else
-    0), and the squares of ``sun_weight`` x sun + the sky's mean (what the adaptive pass allocates by). Each cell
-    of each ``stream`` (pass) draws its own random numbers."""
+    ``block`` image pixels (clipped at the image's edge), float64 ``out`` (rows, cols, 10): 0 the multiply
+    scattered sun radiance per unit irradiance, 1-3 the multiply scattered sky and ground light r, g, b
+    (``physical`` only, else 0), 4 the squares of v = ``sun_weight`` x sun + the sky's mean (what the adaptive
+    pass allocates by), 5 the sun's second order alone (s), 6 the squares of ``sun_weight`` x s, 7 the squares of
+    v - ``sun_weight`` x s (the orders from the third on and the sky), 8 the weight window's importance at the
+    second vertex, 9 the number of paths that had one. Each cell of each ``stream`` (pass) draws its own random
+    numbers."""
     nz, ny, nx = density.shape
     lo = np.array([origin[0], origin[1], origin[2]])
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
@@ -395,7 +426,7 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
         r = (t * stride) % rows  # each thread's share spread over the image (``kernels.spread_stride``)
         stack = np.empty((STACK, 8))
         for q in range(cols):
-            for c in range(5):
+            for c in range(10):
                 out[r, q, c] = 0.0
             y0 = r * block
             x0 = q * block
@@ -411,7 +442,7 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                 dy = forward[1] + xv * right[1] + yv * true_up[1]
                 dz = forward[2] + xv * right[2] + yv * true_up[2]
                 n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-                radiance, er, eg, eb, state = _ms_path(
+                radiance, second, importance, er, eg, eb, state = _ms_path(
                     cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, clear,
                     brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight,
                     f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far,
@@ -422,3 +453,9 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                 out[r, q, 2] += eg
                 out[r, q, 3] += eb
                 out[r, q, 4] += v * v
+                out[r, q, 5] += second
+                out[r, q, 6] += (sun_weight * second) ** 2
+                out[r, q, 7] += (v - sun_weight * second) ** 2
+                if importance >= 0.0:
+                    out[r, q, 8] += importance
+                    out[r, q, 9] += 1.0
