@@ -27,7 +27,8 @@ Free flights are delta tracking against per-brick majorants (``brick_majorant``)
 (``brick_clearance``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
 of every pass has its own random stream, seeded from (seed, pass, cell): the image does not depend on the thread
 count. The kernel returns sums and sums of squares per cell, so that the renderer can spend a second pass where
-the first one's paths disagree.
+the first one's paths disagree, and with them the second order alone and the weight window's importance at the
+second vertex, so that it can filter the second order apart from the diffuse rest and guide the rest's filter.
 
 Under the physical sky (``physical``) a path that leaves the grid after any vertex also brings the light it
 finds there (RGB): the sky view's radiance in its direction, or the lit ground's (``below``, the radiance under
