@@ -73,18 +73,21 @@ MS_FILTER_SECOND = 2.0 / 3.0
 filtered apart. The second carries the rims' sharp light and little noise (1-7 % of the image's mean on the nine
 accuracy views, unfiltered); the orders from the third on carry nearly all of it (13-24 %), in smooth light.
 Filtered together, one noise term served both: the bodies' diffuse light mixed too little, and its noise blurred
-the rims (docs/rendering.md section 4.1: four seeds, nine views, 9.78 -> 8.72 % against the exact path tracer,
+the rims (docs/rendering.md section 4.1: four seeds, nine views, 9.78 -> 8.56 % against the exact path tracer,
 with the rest's own guide)."""
-MS_FILTER_REST_RANGE = 0.5
-"""Range (natural log) of the rest's guide, the weight window's importance at the second vertex: how deep the
-paths' second vertices lie toward the sun, which the diffuse light follows (1: 8.81 %, 2: 8.84 %, 0.5: 8.77 %
-with the guide's ridge 0.1)."""
+MS_FILTER_REST_RANGE = 0.15
+"""Range of the rest's range term, on the weight window's importance at the second vertex itself (0..1: how
+deep the paths' second vertices lie toward the sun, which the diffuse light follows), whose log is the rest's
+guide. On the importance, not its log, so that the deep shadowed cells (all near 0) mix freely and the lit ones
+do not (0.05: 9.06 %, 0.25: 8.66 %, 0.4: 8.70 %, with the noise term 2.5; on the log, range 0.5: 8.72 %, 1:
+8.81 %, 2: 8.84 %)."""
 MS_FILTER_REST_RIDGE = 0.02
-"""Ridge on the rest's guide slope (0.1: 8.77 %, 0.005: 8.74 %, 0.02: 8.72 %)."""
-MS_FILTER_REST_KAPPA = 2.5
+"""Ridge on the rest's guide slope (measured with the range term on the log: 0.1 8.77 %, 0.005 8.74 %, 0.02
+8.72 %)."""
+MS_FILTER_REST_KAPPA = 3.0
 """The noise term's scale for the rest, whose noise is larger and whose light smoother than the second order's
-(with the guide's range 1 and ridge 0.1: 2 9.06 %, 2.5 8.81 %; with today's, 3: 8.66 %, but fig6 toward the sun
-17.4 -> 17.8 %, the worst view worse)."""
+(with today's range term, 2: 8.92 %, 2.5: 8.64 %, 3: 8.56 %, every view at least as good as with 2.5; with the
+range on the log, 3 had made fig6 toward the sun worse, 17.8 %)."""
 MS_FILTER_IMPORTANCE_FLOOR = 1e-4
 """Least importance in the rest's guide (cells no path's second vertex reached, 0 there)."""
 MS_FILTER_OPACITY_RIDGE = 0.005
@@ -672,10 +675,11 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
         second = (total[..., 5] / n[..., 0]).astype(np.float32)
         second_filtered = _local_linear([second], cell_alpha, guide, MS_FILTER_SECOND * settings.ms_filter,
                                         *moments(second_mean, total[..., 6]))
-        importance = np.log(np.maximum(total[..., 8] / np.maximum(total[..., 9], 1.0), MS_FILTER_IMPORTANCE_FLOOR))
-        rest = _local_linear([ms - second] + channels[1:], cell_alpha, importance, settings.ms_filter,
+        importance = total[..., 8] / np.maximum(total[..., 9], 1.0)
+        rest = _local_linear([ms - second] + channels[1:], cell_alpha,
+                             np.log(np.maximum(importance, MS_FILTER_IMPORTANCE_FLOOR)), settings.ms_filter,
                              *moments(mean - second_mean, total[..., 7]), kappa=MS_FILTER_REST_KAPPA,
-                             guide_range=MS_FILTER_REST_RANGE, ridge=MS_FILTER_REST_RIDGE)
+                             guide_range=MS_FILTER_REST_RANGE, ridge=MS_FILTER_REST_RIDGE, ranged=importance)
         per_alpha = [second_filtered[0] + rest[0]] + rest[1:]
     else:
         per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
@@ -738,7 +742,8 @@ def _box3(a: np.ndarray) -> np.ndarray:
 
 def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
                   value: np.ndarray, noise: np.ndarray, kappa: float = MS_FILTER_KAPPA,
-                  guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE) -> list[np.ndarray]:
+                  guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE,
+                  ranged: np.ndarray | None = None) -> list[np.ndarray]:
     """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares plane
     of its window's values per unit opacity against the guide (a log: of the march's radiance per unit opacity
     for the second order, of the weight window's importance for the rest) and the opacity, read at the cell's own
@@ -748,8 +753,8 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     opacity's is not: a silhouette's outermost cell has neighbours on one side only, and the shrink left it 6 %
     dark on a linear ramp). The window has radius
     round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
-    exp(-(guide_p - guide_q)^2 / 2 guide_range^2) exp(-(value_p - value_q)^2 / 2 kappa^2
-    (noise_p + noise_q)): cells whose guides differ much (a sunlit rim next to a shadowed body) or whose
+    exp(-(r_p - r_q)^2 / 2 guide_range^2) exp(-(value_p - value_q)^2 / 2 kappa^2 (noise_p + noise_q)), r the
+    guide or ``ranged`` where given: cells whose guides differ much (a sunlit rim next to a shadowed body) or whose
     estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a fit, not a weighted
     mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean needed a
     narrow window (sigma 1); the fit takes a wider one (1.5) for less noise; the opacity regressor keeps the
@@ -759,9 +764,10 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     rows, cols = alpha.shape
     a = np.asarray(alpha, dtype=np.float64)
     x = np.asarray(guide, dtype=np.float64)
+    z = x if ranged is None else np.asarray(ranged, dtype=np.float64)
     ys = [np.divide(c, a, out=np.zeros((rows, cols)), where=a > 1e-6) for c in channels]
-    pa, px, pv, pn = (np.pad(z, r) for z in (a, x, np.asarray(value, dtype=np.float64),
-                                             np.asarray(noise, dtype=np.float64)))
+    pa, px, pz, pv, pn = (np.pad(q, r) for q in (a, x, z, np.asarray(value, dtype=np.float64),
+                                                 np.asarray(noise, dtype=np.float64)))
     pys = [np.pad(y, r) for y in ys]
     windows, weights = [], []
     # weighted sums of 1, the offsets (guide: g, opacity: o) from the cell's own, their products, and the values
@@ -771,7 +777,7 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
         for dx in range(-r, r + 1):
             window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
             w = pa[window] * math.exp(-0.5 * (dy * dy + dx * dx) / sigma**2) * np.exp(
-                -0.5 * ((px[window] - x) / guide_range) ** 2)
+                -0.5 * ((pz[window] - z) / guide_range) ** 2)
             if dy or dx:
                 w = w * np.exp(-0.5 * (pv[window] - value) ** 2
                                / (kappa**2 * (pn[window] + noise) + 1e-30))
