@@ -151,8 +151,8 @@ class RenderSettings:
     the validation views); False: the exact estimator (a reference)."""
     ms_filter: float = 1.5
     """``"path"``: standard deviation (cells) of the spatial weight of the filter that smooths the multiple
-    scattering per unit opacity (a local plane against the march's radiance and the opacity, ``_local_linear``;
-    0: none; 0..8)."""
+    scattering per unit opacity from the third order on; the second order's is ``MS_FILTER_SECOND`` of it (local
+    planes against a guide and the opacity, ``_local_linear``; 0: none; 0..8)."""
     octaves: int = 8
     """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
     tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
@@ -751,15 +751,15 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     plane would reach beyond its data). Each slope has a ridge (``ridge``, MS_FILTER_OPACITY_RIDGE); the guide's
     is also shrunk by the cell's leverage, the squared offset of its own guide from the window's mean (the
     opacity's is not: a silhouette's outermost cell has neighbours on one side only, and the shrink left it 6 %
-    dark on a linear ramp). The window has radius
-    round(1.5 sigma) cells; a neighbour q of p weighs alpha_q exp(-d^2 / 2 sigma^2)
-    exp(-(r_p - r_q)^2 / 2 guide_range^2) exp(-(value_p - value_q)^2 / 2 kappa^2 (noise_p + noise_q)), r the
-    guide or ``ranged`` where given: cells whose guides differ much (a sunlit rim next to a shadowed body) or whose
-    estimates differ by more than their noise (a bright rim one cell wide) barely mix. Why a fit, not a weighted
-    mean: inside the window the light follows the march's radiance, which a mean blurs, so the mean needed a
-    narrow window (sigma 1); the fit takes a wider one (1.5) for less noise; the opacity regressor keeps the
-    silhouettes' rims sharp (docs/rendering.md section 4.1). Clear cells next to the cloud get their neighbours'
-    value (the bilinear upsampling reads them); 0 where no cell in the window has opacity."""
+    dark on a linear ramp). The window has radius round(1.5 sigma) cells; a neighbour q of p weighs
+    alpha_q exp(-d^2 / 2 sigma^2) exp(-(r_p - r_q)^2 / 2 guide_range^2) exp(-(value_p - value_q)^2 / 2 kappa^2
+    (noise_p + noise_q)), r the guide or ``ranged`` where given: cells whose guides differ much (a sunlit rim
+    next to a shadowed body) or whose estimates differ by more than their noise (a bright rim one cell wide)
+    barely mix. Why a fit, not a weighted mean: inside the window the light follows the march's radiance, which a
+    mean blurs, so the mean needed a narrow window (sigma 1); the fit takes a wider one (1.5) for less noise; the
+    opacity regressor keeps the silhouettes' rims sharp (docs/rendering.md section 4.1). Clear cells next to the
+    cloud get their neighbours' value (the bilinear upsampling reads them); 0 where no cell in the window has
+    opacity."""
     r = max(1, int(round(1.5 * sigma)))
     rows, cols = alpha.shape
     a = np.asarray(alpha, dtype=np.float64)
