@@ -184,7 +184,7 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
     errors = []
     for _ in range(300):
         uz, uy, ux = rng.uniform(0, nz - 1), rng.uniform(0, ny - 1), rng.uniform(0, nx - 1)
-        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux)
+        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, kernels.sun_occupancy(d), d, k, h, uz, uy, ux)
         want = marched_depth(d, k, h, np.array([ux, uy, uz]), direction, 4000)
         errors.append(abs(math.exp(-got) - math.exp(-want)))
     assert max(errors) < 0.03 and np.mean(errors) < 0.003
@@ -214,12 +214,51 @@ def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
         sigma = k * kernels._trilinear(d, k0, k1, fz, j0, j1, fy, i0, i1, fx)
         if sigma <= 0.0:
             continue
-        got.append(kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, uz, uy, ux))
+        got.append(kernels.sun_depth_at(tau_p, perm, iperm, sp, kernels.sun_occupancy(d), d, k, h, uz, uy, ux))
         want.append(marched_depth(d, k, h, np.array([ux, uy, uz]), direction, 2000))
         weight.append(sigma)
     got, want, weight = map(np.array, (got, want, weight))
     assert len(weight) > 400 and np.median(want) > 5.0
     assert (weight * np.exp(-got)).sum() / (weight * np.exp(-want)).sum() == pytest.approx(1.0, abs=0.01)
+
+
+def test_sun_depth_sees_through_a_gap_the_sweep_blurs():
+    """A dense slab (15 optical depths per voxel) cut by a slot three voxels wide along the sun, and a small cube
+    far from it: from points up to 12 voxels down the slot the sun is seen unobstructed, as a fine march sees it.
+    The sweep alone, interpolated plane after plane, fills the slot in (the mean transmittance it gives there is
+    under 0.5): that is what darkened the silver linings when the march stopped after 3 voxels. The empty bricks
+    are jumped with the same answer as marching through them."""
+    nz, ny, nx = 40, 12, 48
+    d = np.zeros((nz, ny, nx), dtype=np.float32)
+    d[2:24, :, 8:30] = 2.5e-3  # 0.25 /m: 15 optical depths per 60 m voxel
+    direction = np.array([0.3, 0.0, 1.0]) / np.linalg.norm([0.3, 0.0, 1.0])
+    h, k = 60.0, 100.0
+    rng = np.random.default_rng(3)
+    # the slot follows the sun up through the slab: x = x0 + 0.3 (z - z0) in voxel-centre coordinates
+    cut = np.arange(nz) * 0.3 + 14.0
+    zz, xx = np.meshgrid(np.arange(nz), np.arange(nx), indexing="ij")
+    d[np.broadcast_to((np.abs(xx - cut[:, None]) < 1.5)[:, None, :], d.shape)] = 0.0
+    d[30:34, 4:8, 36:40] = 1e-3  # a cube above and beside, far from the slab: empty bricks in between
+    tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
+    occupancy = kernels.sun_occupancy(d)
+    full = np.ones_like(occupancy)
+    worst_slot, worst_jump = 0.0, 0.0
+    seen = []
+    for _ in range(200):
+        z = rng.uniform(12.0, 23.0)
+        u = np.array([z * 0.3 + 14.0 + rng.uniform(-0.05, 0.05), rng.uniform(0, ny - 1), z])
+        want = marched_depth(d, k, h, u, direction, 4000)
+        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, occupancy, d, k, h, u[2], u[1], u[0])
+        marched = kernels.sun_depth_at(tau_p, perm, iperm, sp, full, d, k, h, u[2], u[1], u[0])
+        seen.append(math.exp(-want))
+        worst_slot = max(worst_slot, abs(math.exp(-got) - math.exp(-want)))
+        worst_jump = max(worst_jump, abs(math.exp(-got) - math.exp(-marched)))
+    assert np.mean(seen) > 0.99  # the slot is clear all the way up
+    assert worst_slot < 0.01 and worst_jump < 0.01
+    # the sweep alone in the slot, 5-12 voxels down: far too dark
+    swept = np.transpose(tau_p, np.argsort(perm))
+    in_slot = [swept[z, 6, int(round(cut[z]))] for z in range(12, 19)]
+    assert np.mean(np.exp(-np.array(in_slot))) < 0.5
 
 
 # --- images --------------------------------------------------------------------------------------------------------
@@ -354,7 +393,7 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
             for tm, dt in zip(mids, ends - starts):
                 u = (camera.position + tm * ray - lo) / h - 0.5
                 sigma = k * float(trilinear(d, u))
-                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, d, k, h, u[2], u[1], u[0])
+                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, kernels.sun_occupancy(d), d, k, h, u[2], u[1], u[0])
                 j = sun.irradiance * np.exp(-tau) / (4 * np.pi) + j_amb
                 colours.append(settings.albedo * j)
                 alphas.append(1.0 - np.exp(-sigma * dt))

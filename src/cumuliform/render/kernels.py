@@ -14,7 +14,7 @@ Kernels:
   segment in between (inside one trilinear cell: a cubic) is integrated with Simpson's rule. A ray that leaves
   through a side face before reaching the previous plane gets its own voxel's extinction over the part of the step
   inside the box. Sequential over planes, parallel within a plane.
-* ``sun_depth_at``: the optical depth toward the sun from any point: a short march through the first voxels,
+* ``sun_depth_at``: the optical depth toward the sun from any point: a march through the first 10 voxels,
   then the sweep's value interpolated where it ends (what the camera march and the path tracer use).
 * ``column_optical_depth``: optical depth straight up, and of whole columns (the ambient light's occlusion).
 * ``march_optical_depth``: the same optical depths as the sweep by marching a ray per voxel (slow; the tests'
@@ -354,10 +354,18 @@ at most 1e-5 of the source per sample (fig5's frame at 1280 x 720: 2e-6 relative
 
 NEAR_STEP = 0.5
 """Step (voxels) of the march toward the sun that precedes the sweep's interpolation (midpoint rule: 0.75 left
-the extinction-weighted transmittance 1.6 % too high in a cloud of 12 optical depths per voxel, 0.5 within 1 %)."""
-NEAR_STEPS = 6
-"""Steps of that march: 3 voxels (docs/rendering.md section 4: 2 voxels left 11.5 %, 5 voxels 6.0 % of the
-single-scattering error toward the sun that 3 voxels leave at 7.5 %)."""
+the extinction-weighted transmittance 1.6 % too high in a cloud of 12 optical depths per voxel, 0.5 within 1 %;
+0.05 to 0.5 gave the same single scattering of fig6 toward the sun)."""
+NEAR_VOXELS = 10.0
+"""How far (voxels) that march goes before the sweep takes over. The sweep interpolates each plane from the one
+before, so a shadow's edge spreads over its planes; where the sun grazes a cloud's edge or shines through a gap
+(the silver lining seen toward the sun) the lit rim then takes the core's optical depth. Against Mitsuba's single
+scattering of fig6 seen toward the sun (2 x 256 spp, relative RMSE with its noise removed): 3 voxels 26.7 %, 6
+voxels 16.9 %, 10 voxels 5.7 %, 20 voxels 4.1 %, all the way to the grid's face 4.1 %; the whole light (2 x 64
+spp, 4 x 4 blocks) 8.2 % -> 3.1 % with 10 voxels (3.9 % with 20). fig5's frame at 1280 x 720 costs 11 % more CPU
+time with 10 voxels, 20 % with 20 (docs/rendering.md section 4)."""
+SUN_BRICK = 2
+"""Edge (voxels) of the occupancy bricks the march toward the sun skips (``sun_occupancy``)."""
 NEAR_CUTOFF = 10.0
 """Optical depth after which the march stops (transmittance 5e-5)."""
 
@@ -372,22 +380,37 @@ def _pick(m, a, b, c):
 
 
 @njit(cache=True, fastmath=True)
-def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
+def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux):
     """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order); ``h``
     is the voxel edge (m).
 
-    The first ``NEAR_STEPS`` x ``NEAR_STEP`` voxels toward the sun are marched (midpoint rule), the rest is the
-    sweep's (``_swept_depth_at`` from where the march ends): in clouds whose voxels are many mean free paths thick
-    the lit skin is thinner than a voxel, and interpolating the sweep across it made the single scattering of the
-    default primitive seen toward the sun 32 % (relative RMSE) from Mitsuba's, with the march 7.5 %. The march
-    stops once it has counted ``NEAR_CUTOFF`` optical depths."""
+    The first ``NEAR_VOXELS`` toward the sun are marched (midpoint rule, ``NEAR_STEP``), jumping across the empty
+    bricks of ``sun_occ`` (``sun_occupancy``); the rest is the sweep's (``_swept_depth_at`` from where the march
+    ends). In clouds whose voxels are many mean free paths thick the lit skin is thinner than a voxel, and the
+    sweep's interpolation blurs the shadow's edge over its planes (``NEAR_VOXELS``). The march stops once it has
+    counted ``NEAR_CUTOFF`` optical depths."""
     nz, ny, nx = density.shape
+    mz, my, mx = sun_occ.shape
     dz = sp[iperm[0]]
     dy = sp[iperm[1]]
     dx = sp[iperm[2]]
     tau = 0.0
     z, y, x = uz, uy, ux
-    for _ in range(NEAR_STEPS):
+    travelled = 0.0
+    while travelled < NEAR_VOXELS:
+        bz = min(max(int(math.floor(z / SUN_BRICK)), 0), mz - 1)
+        by = min(max(int(math.floor(y / SUN_BRICK)), 0), my - 1)
+        bx = min(max(int(math.floor(x / SUN_BRICK)), 0), mx - 1)
+        if sun_occ[bz, by, bx] == 0:  # jump to the brick's exit
+            s = min(_brick_run(z, dz, bz, mz, nz), _brick_run(y, dy, by, my, ny),
+                    _brick_run(x, dx, bx, mx, nx)) + 1e-4
+            z += s * dz
+            y += s * dy
+            x += s * dx
+            travelled += s
+            if not (-0.5 <= z <= nz - 0.5 and -0.5 <= y <= ny - 0.5 and -0.5 <= x <= nx - 0.5):
+                return tau  # left the grid through empty bricks: nothing more toward the sun
+            continue
         zm = z + 0.5 * NEAR_STEP * dz
         ym = y + 0.5 * NEAR_STEP * dy
         xm = x + 0.5 * NEAR_STEP * dx
@@ -397,9 +420,28 @@ def sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
         z += NEAR_STEP * dz
         y += NEAR_STEP * dy
         x += NEAR_STEP * dx
+        travelled += NEAR_STEP
         if tau > NEAR_CUTOFF:
             return tau
     return tau + _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, z, y, x)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _brick_run(u, d, b, m, n):
+    """Distance (voxels) along an axis whose direction cosine is ``d`` from voxel-centre coordinate ``u`` in
+    brick ``b`` (of ``m`` on an axis of ``n`` voxels) to the face it leaves the brick by: the box's face
+    (``-0.5``, ``n - 0.5``) for the outermost bricks."""
+    if d > 1e-12:
+        return ((b + 1) * SUN_BRICK - u if b < m - 1 else n - 0.5 - u) / d
+    if d < -1e-12:
+        return (b * SUN_BRICK - u if b > 0 else -0.5 - u) / d
+    return 1e30
+
+
+def sun_occupancy(density: np.ndarray) -> np.ndarray:
+    """uint8 per brick of ``SUN_BRICK`` voxels: whether a trilinear sample in it can be non-zero (``occupancy``):
+    where ``sun_depth_at``'s march must sample."""
+    return occupancy(density, SUN_BRICK)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -474,7 +516,7 @@ def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
 
 
 @njit(cache=True, fastmath=True)
-def _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, density, scale, origin, h, sx, sy, sz):
+def _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, sun_occ, density, scale, origin, h, sx, sy, sz):
     """Optical depth toward the sun from ground point (gx, gy, 0): from where the sun ray enters the grid (0 when
     it misses the grid)."""
     nz, ny, nx = density.shape
@@ -486,12 +528,12 @@ def _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, density, scale, origin, h,
     ux = (gx + t * sx - lox) / h - 0.5
     uy = (gy + t * sy - loy) / h - 0.5
     uz = (t * sz - loz) / h - 0.5
-    return sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux)
+    return sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, sun_dir, amb_k, oct_a,
-                  oct_b):
+def _ground_light(gx, gy, tau_p, perm, iperm, sp, sun_occ, density, scale, tau_col, origin, h, sun_dir, amb_k,
+                  oct_a, oct_b):
     """Light factors of the Lambertian ground at (gx, gy, 0): (sun, sky) such that its radiance in channel c is
     ``albedo[c] / pi (E_sun[c] sun + pi L_sky[c] sky)``: ``sun`` is cos(sun zenith) times the octave-summed
     transmittance toward the sun, ``sky`` is exp(-amb_k tau) of the grid column above the point."""
@@ -499,8 +541,8 @@ def _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origi
     sz = sun_dir[2]
     sun = 0.0
     if sz > 0.0:
-        tau = _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, density, scale, origin, h, sun_dir[0], sun_dir[1],
-                                sz)
+        tau = _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, sun_occ, density, scale, origin, h, sun_dir[0],
+                                sun_dir[1], sz)
         sun = sz * _ms_transmittance(tau, oct_a, oct_b)
     ux = (gx - origin[0]) / h
     uy = (gy - origin[1]) / h
@@ -513,8 +555,8 @@ def _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origi
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def below_radiance(tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, sun_dir, sun_irr, sky_rad, albedo,
-                   has_ground, amb_k, oct_a, oct_b):
+def below_radiance(tau_p, perm, iperm, sp, sun_occ, density, scale, tau_col, origin, h, sun_dir, sun_irr, sky_rad,
+                   albedo, has_ground, amb_k, oct_a, oct_b):
     """float32 (3, ny, nx): radiance arriving at the cloud from below each column centre: the lit ground's, or
     the sky's when there is no ground."""
     ny, nx = tau_col.shape
@@ -524,8 +566,8 @@ def below_radiance(tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, s
         for i in range(nx):
             gx = origin[0] + (i + 0.5) * h
             if has_ground:
-                sun, sky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h, sun_dir,
-                                         amb_k, oct_a, oct_b)
+                sun, sky = _ground_light(gx, gy, tau_p, perm, iperm, sp, sun_occ, density, scale, tau_col, origin, h,
+                                         sun_dir, amb_k, oct_a, oct_b)
                 for c in range(3):
                     out[c, j, i] = albedo[c] * INV_PI * (sun_irr[c] * sun + math.pi * sky_rad[c] * sky)
             else:
@@ -623,8 +665,8 @@ def _hg(c, g):
 
 
 @njit(cache=True, fastmath=True)
-def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ,
-           brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
+def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below,
+           occ, brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
            g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,
            ground_a, ground_b, physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb,
            geo, atm, ap, aerial):
@@ -710,7 +752,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
                 # a sample that adds under MIN_SHADED of the source (a cloud's faint trilinear fringe, or
                 # behind most of the opacity) skips the sun's optical depth and the light
                 if trans * (1.0 - ext) > MIN_SHADED:
-                    ts = sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux)
+                    ts = sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
                     if halving:  # b = 1/2: exp(-b^o tau) = exp(-b^(o+1) tau)^2, one exp for all octaves
                         e = math.exp(-oct_b[n_oct - 1] * ts)
                         sun = phase[n_oct - 1] * e
@@ -783,8 +825,8 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             gsun = 0.0
             gsky = 0.0
             if t_ground < 1e300:
-                gsun, gsky = _ground_light(ox + t_ground * dx, oy + t_ground * dy, tau_p, perm, iperm, sp, density,
-                                           scale, tau_col, origin, h, sun_dir, amb_k, ground_a, ground_b)
+                gsun, gsky = _ground_light(ox + t_ground * dx, oy + t_ground * dy, tau_p, perm, iperm, sp, sun_occ,
+                                           density, scale, tau_col, origin, h, sun_dir, amb_k, ground_a, ground_b)
             lr, lg, lb = _physical_background(ox, oy, oz, dx, dy, dz, t_ground, gsun, gsky, ground_albedo, tile,
                                               tile_scale, has_texture, sun_irr, e_sky, skyview, trans_rgb, geo, atm,
                                               ap, aerial)
@@ -797,7 +839,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
         if t_ground < 1e300:
             gx = ox + t_ground * dx
             gy = oy + t_ground * dy
-            gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, density, scale, tau_col, origin, h,
+            gsun, gsky = _ground_light(gx, gy, tau_p, perm, iperm, sp, sun_occ, density, scale, tau_col, origin, h,
                                        sun_dir, amb_k, ground_a, ground_b)
             ar, ag, ab = ground_albedo[0], ground_albedo[1], ground_albedo[2]
             if has_texture:
@@ -813,7 +855,7 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick, origin, h,
+def render_kernel(density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, brick, origin, h,
                   cam_pos, forward, right, true_up, tan_half, width, height, supersample,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                   albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
@@ -866,9 +908,9 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, tau_up, tau_col, below
                     u = _hash01(seed, row * supersample + sub_y, col * supersample + sub_x) if jitter else 0.0
                     rr, gg, bb, tt, t0, t1, t2, t3, t4, t5 = _trace(
                         cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase, density, scale,
-                        tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, brick, origin, h, sun_dir, sun_irr,
-                        sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward, g_back, back_weight, oct_a,
-                        oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance, ground_a, ground_b,
+                        tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, brick, origin, h, sun_dir,
+                        sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward, g_back, back_weight,
+                        oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance, ground_a, ground_b,
                         physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb, geo,
                         atm, ap, aerial)
                     r += rr

@@ -468,9 +468,11 @@ def render(
     with _Threads(settings.threads):
         if sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0:
             tau_p, perm, iperm, sp = _sweep(d, k, h, sun_dir)
+            sun_occ = kernels.sun_occupancy(d)
         else:
             perm, iperm, sp = _sweep_layout(sun_dir)
             tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
+            sun_occ = np.zeros((1, 1, 1), dtype=np.uint8)  # every brick empty: no march toward a missing sun
         tau_up = np.zeros((1, 1, 1), dtype=np.float32)  # read only by the march's ambient term
         if amb_k > 0.0 and use_ambient:
             tau_up, tau_col = kernels.column_optical_depth(d, k, h)
@@ -478,9 +480,9 @@ def render(
             tau_col = (d.sum(axis=0, dtype=np.float64) * (k * h)).astype(np.float32)
         else:
             tau_col = np.zeros(d.shape[1:], dtype=np.float32)
-        below = kernels.below_radiance(tau_p, perm, iperm, sp, d, k, tau_col, origin, h, sun_dir, env.below_sun,
-                                       env.below_sky, env.below_albedo, ground is not None, amb_k, ground_a,
-                                       ground_b)
+        below = kernels.below_radiance(tau_p, perm, iperm, sp, sun_occ, d, k, tau_col, origin, h, sun_dir,
+                                       env.below_sun, env.below_sky, env.below_albedo, ground is not None, amb_k,
+                                       ground_a, ground_b)
         occ = kernels.occupancy(d, kernels.BRICK)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
@@ -489,7 +491,7 @@ def render(
 
         def march(pixels: np.ndarray, supersample: int) -> None:
             kernels.render_kernel(
-                d, k, tau_p, perm, iperm, sp, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
+                d, k, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
                 camera.position.astype(np.float64), forward, right, true_up,
                 math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, supersample,
                 sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
@@ -503,7 +505,7 @@ def render(
         if shading == "physical" and settings.antialias and settings.supersample == 1:
             _antialias(out, settings.antialias_budget, settings.antialias_tolerance, march)
         if path_traced:
-            ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, origin, h, camera, sun_dir,
+            ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, sun_occ, origin, h, camera, sun_dir,
                                       float(sun_irr.mean()), settings, alpha, out, env, below, ground is not None)
             if env.physical:
                 out += ms[..., None] * tint[..., :3] + ms_sky * tint[..., 3:]
@@ -601,8 +603,8 @@ def _worst_first(error: np.ndarray, limit: int, tolerance: float, pixels: int) -
 
 
 def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
-                 origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray, sun_weight: float,
-                 settings: RenderSettings,
+                 sun_occ: np.ndarray, origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray,
+                 sun_weight: float, settings: RenderSettings,
                  alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
@@ -630,7 +632,7 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
 
     def trace(samples: np.ndarray, stream: int) -> np.ndarray:
         sums = np.empty((rows, cols, 10))
-        scatter.ms_kernel(d, k, maj, clear, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_dir,
+        scatter.ms_kernel(d, k, maj, clear, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_occ, sun_dir,
                           settings.albedo, settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s,
                           g_forward_s, back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
                           math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,

@@ -217,10 +217,10 @@ def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _sun_depth(x, y, z, tau_p, perm, iperm, sp, density, scale, origin, h):
+def _sun_depth(x, y, z, tau_p, perm, iperm, sp, sun_occ, density, scale, origin, h):
     """The sun's optical depth from world point (x, y, z) (``kernels.sun_depth_at``, the march's)."""
     inv_h = 1.0 / h
-    return sun_depth_at(tau_p, perm, iperm, sp, density, scale, h, (z - origin[2]) * inv_h - 0.5,
+    return sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, (z - origin[2]) * inv_h - 0.5,
                         (y - origin[1]) * inv_h - 0.5, (x - origin[0]) * inv_h - 0.5)
 
 
@@ -296,8 +296,8 @@ def _importance(f, ts):
 
 @njit(cache=True, fastmath=True)
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
-             sp, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, physical,
-             skyview, geo, below, has_ground, ground_far, stack):
+             sp, sun_occ, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s,
+             physical, skyview, geo, below, has_ground, ground_far, stack):
     """(multiply scattered sun radiance per unit irradiance, its second order alone, the weight window's
     importance at the second vertex (-1 if the path has none), multiply scattered sky radiance r, g, b, state)
     along one camera ray (see the module docstring; the sky's only when ``physical``). ``stack`` (rows >= 1,
@@ -350,8 +350,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                 t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, 1.0, brick,
                                          origin, h, state)
                 if t2 >= 0.0:
-                    ts = _sun_depth(ox + t2 * ex, oy + t2 * ey, oz + t2 * ez, tau_p, perm, iperm, sp, density, scale,
-                                    origin, h)
+                    ts = _sun_depth(ox + t2 * ex, oy + t2 * ey, oz + t2 * ez, tau_p, perm, iperm, sp, sun_occ,
+                                    density, scale, origin, h)
                     e = share * weight * w * albedo * _sun_transmittance(1, f, ts) * _phase(
                         ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
                     radiance += e
@@ -360,7 +360,7 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             weight *= w
             depth = 1
             continue
-        ts = _sun_depth(ox, oy, oz, tau_p, perm, iperm, sp, density, scale, origin, h)
+        ts = _sun_depth(ox, oy, oz, tau_p, perm, iperm, sp, sun_occ, density, scale, origin, h)
         sun = _sun_transmittance(depth, f, ts)
         if depth == 1:
             importance = _importance(f, ts)
@@ -405,10 +405,10 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back,
-              back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right, true_up, tan_half,
-              width, height, block, samples, seed, stream, sun_weight, out, physical, skyview, geo, below, has_ground,
-              ground_far):
+def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, sp, sun_occ, sun_dir, albedo,
+              g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right,
+              true_up, tan_half, width, height, block, samples, seed, stream, sun_weight, out, physical, skyview, geo,
+              below, has_ground, ground_far):
     """Sums over ``samples[r, q]`` paths per cell through uniformly random points of its block of ``block`` x
     ``block`` image pixels (clipped at the image's edge), float64 ``out`` (rows, cols, 10): 0 the multiply
     scattered sun radiance per unit irradiance, 1-3 the multiply scattered sky and ground light r, g, b
@@ -445,9 +445,9 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                 n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
                 radiance, second, importance, er, eg, eb, state = _ms_path(
                     cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, clear,
-                    brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_dir, albedo, g_forward, g_back, back_weight,
-                    f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground, ground_far,
-                    stack)
+                    brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ, sun_dir, albedo, g_forward, g_back,
+                    back_weight, f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground,
+                    ground_far, stack)
                 v = sun_weight * radiance + (er + eg + eb) / 3.0
                 out[r, q, 0] += radiance
                 out[r, q, 1] += er
