@@ -362,8 +362,8 @@ before, so a shadow's edge spreads over its planes; where the sun grazes a cloud
 (the silver lining seen toward the sun) the lit rim then takes the core's optical depth. Against Mitsuba's single
 scattering of fig6 seen toward the sun (2 x 256 spp, relative RMSE with its noise removed): 3 voxels 26.7 %, 6
 voxels 16.9 %, 10 voxels 5.7 %, 20 voxels 4.1 %, all the way to the grid's face 4.1 %; the whole light (2 x 64
-spp, 4 x 4 blocks) 8.2 % -> 3.1 % with 10 voxels (3.9 % with 20). fig5's frame at 1280 x 720 costs 11 % more CPU
-time with 10 voxels, 20 % with 20 (docs/rendering.md section 4)."""
+spp, 4 x 4 blocks) 8.2 % -> 3.1 % with 10 voxels (3.9 % with 20). It costs: fig5's frame at 1280 x 720 renders in
+2.3 s against 1.8-1.9 s with 3 voxels (best of three, in turn; docs/rendering.md sections 4 and 8)."""
 SUN_BRICK = 2
 """Edge (voxels) of the occupancy bricks the march toward the sun skips (``sun_occupancy``)."""
 NEAR_CUTOFF = 10.0
