@@ -179,12 +179,13 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
     h, k = 20.0, 100.0
     direction = np.array([-0.5, -0.4, 0.75]) / np.linalg.norm([-0.5, -0.4, 0.75])
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
+    occupancy = kernels.sun_occupancy(d)
     rng = np.random.default_rng(1)
     nz, ny, nx = d.shape
     errors = []
     for _ in range(300):
         uz, uy, ux = rng.uniform(0, nz - 1), rng.uniform(0, ny - 1), rng.uniform(0, nx - 1)
-        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, kernels.sun_occupancy(d), d, k, h, uz, uy, ux)
+        got = kernels.sun_depth_at(tau_p, perm, iperm, sp, occupancy, d, k, h, uz, uy, ux)
         want = marched_depth(d, k, h, np.array([ux, uy, uz]), direction, 4000)
         errors.append(abs(math.exp(-got) - math.exp(-want)))
     assert max(errors) < 0.03 and np.mean(errors) < 0.003
@@ -204,6 +205,7 @@ def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
     h, k = 20.0, 100.0
     direction = np.array(direction) / np.linalg.norm(direction)
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
+    occupancy = kernels.sun_occupancy(d)
     nz, ny, nx = d.shape
     points = np.random.default_rng(1).uniform(0, 1, (3000, 3)) * (np.array([nz, ny, nx]) - 1)
     got, want, weight = [], [], []
@@ -214,7 +216,7 @@ def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
         sigma = k * kernels._trilinear(d, k0, k1, fz, j0, j1, fy, i0, i1, fx)
         if sigma <= 0.0:
             continue
-        got.append(kernels.sun_depth_at(tau_p, perm, iperm, sp, kernels.sun_occupancy(d), d, k, h, uz, uy, ux))
+        got.append(kernels.sun_depth_at(tau_p, perm, iperm, sp, occupancy, d, k, h, uz, uy, ux))
         want.append(marched_depth(d, k, h, np.array([ux, uy, uz]), direction, 2000))
         weight.append(sigma)
     got, want, weight = map(np.array, (got, want, weight))
@@ -373,6 +375,7 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
     settings = RenderSettings(min_transmittance=0.0)
     image = render(d, grid, camera, sun, sky, None, shading="paper", settings=settings)
     tau_p, perm, iperm, sp = _sweep(d, k, h, sun.direction)
+    occupancy = kernels.sun_occupancy(d)
     nz, ny, nx = d.shape
     lo = grid.origin
     hi = lo + h * np.array([nx, ny, nz])
@@ -393,7 +396,7 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
             for tm, dt in zip(mids, ends - starts):
                 u = (camera.position + tm * ray - lo) / h - 0.5
                 sigma = k * float(trilinear(d, u))
-                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, kernels.sun_occupancy(d), d, k, h, u[2], u[1], u[0])
+                tau = kernels.sun_depth_at(tau_p, perm, iperm, sp, occupancy, d, k, h, u[2], u[1], u[0])
                 j = sun.irradiance * np.exp(-tau) / (4 * np.pi) + j_amb
                 colours.append(settings.albedo * j)
                 alphas.append(1.0 - np.exp(-sigma * dt))

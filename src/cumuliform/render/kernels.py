@@ -401,9 +401,9 @@ def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
         bz = min(max(int(math.floor(z / SUN_BRICK)), 0), mz - 1)
         by = min(max(int(math.floor(y / SUN_BRICK)), 0), my - 1)
         bx = min(max(int(math.floor(x / SUN_BRICK)), 0), mx - 1)
-        if sun_occ[bz, by, bx] == 0:  # jump to the brick's exit
-            s = min(_brick_run(z, dz, bz, mz, nz), _brick_run(y, dy, by, my, ny),
-                    _brick_run(x, dx, bx, mx, nx)) + 1e-4
+        if sun_occ[bz, by, bx] == 0:  # jump to the brick's exit (the box's face for the outermost bricks)
+            face = box_interval(x, y, z, dx, dy, dz, -0.5, -0.5, -0.5, nx - 0.5, ny - 0.5, nz - 0.5)[1]
+            s = brick_exit(0.0, face, x, y, z, dx, dy, dz, bx, by, bz, mx, my, mz, SUN_BRICK, 1.0) + 1e-4
             z += s * dz
             y += s * dy
             x += s * dx
@@ -424,18 +424,6 @@ def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
         if tau > NEAR_CUTOFF:
             return tau
     return tau + _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, z, y, x)
-
-
-@njit(cache=True, fastmath=True, inline="always")
-def _brick_run(u, d, b, m, n):
-    """Distance (voxels) along an axis whose direction cosine is ``d`` from voxel-centre coordinate ``u`` in
-    brick ``b`` (of ``m`` on an axis of ``n`` voxels) to the face it leaves the brick by: the box's face
-    (``-0.5``, ``n - 0.5``) for the outermost bricks."""
-    if d > 1e-12:
-        return ((b + 1) * SUN_BRICK - u if b < m - 1 else n - 0.5 - u) / d
-    if d < -1e-12:
-        return (b * SUN_BRICK - u if b > 0 else -0.5 - u) / d
-    return 1e30
 
 
 def sun_occupancy(density: np.ndarray) -> np.ndarray:
