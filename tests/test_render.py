@@ -646,32 +646,37 @@ def test_brick_majorant_bounds_every_trilinear_sample_in_its_brick():
 
 
 def test_brick_clearance_is_the_chebyshev_distance_to_the_nearest_occupied_brick():
-    from cumuliform.render.scatter import brick_clearance
+    from cumuliform.render.kernels import brick_clearance
 
     rng = np.random.default_rng(2)
-    maj = np.where(rng.uniform(size=(9, 11, 14)) < 0.02, 1.0, 0.0).astype(np.float32)
-    clear = brick_clearance(maj)
-    full = np.argwhere(maj > 0)
-    for index in np.ndindex(maj.shape):
+    occupied = rng.uniform(size=(9, 11, 14)) < 0.02
+    clear = brick_clearance(occupied)
+    full = np.argwhere(occupied)
+    for index in np.ndindex(occupied.shape):
         assert clear[index] == np.abs(full - np.array(index)).max(axis=1).min()
-    assert (brick_clearance(np.zeros((3, 4, 5), np.float32)) == 255).all()
+    assert (brick_clearance(np.zeros((3, 4, 5), bool)) == 255).all()
 
 
-def test_free_flights_jumping_over_empty_bricks_find_the_collisions_of_a_brick_by_brick_walk(monkeypatch):
-    """Small clouds in a large empty box: the same paths as when every brick is visited."""
-    import cumuliform.render.scatter as scatter
+def test_rays_jumping_over_empty_bricks_see_what_a_brick_by_brick_walk_sees(monkeypatch):
+    """Small clouds in a large empty box: the march's camera rays and the path tracer's free flights give the same
+    image as when every brick is visited."""
+    import cumuliform.render.kernels as kernels
 
     d = np.zeros((24, 40, 48), np.float32)
     d[4:12, 5:13, 6:14] = blobs(shape=(8, 8, 8))
     d[10:20, 25:35, 30:40] = blobs(shape=(10, 10, 10))
     grid = Grid((0, 0, 600), 20.0, d.shape)
-    camera = Camera.view(grid, "side", 48, 24, density=d)
     settings = RenderSettings(ms_samples=32)
-    jumping = render(d, grid, camera, Sun(), settings=settings)
-    monkeypatch.setattr(scatter, "brick_clearance", lambda maj: np.ones(maj.shape, np.uint8))
-    walking = render(d, grid, camera, Sun(), settings=settings)
-    assert jumping.max() > 0.1
-    np.testing.assert_allclose(jumping, walking, rtol=1e-4, atol=1e-6)
+    cameras = [Camera.view(grid, "side", 48, 24, density=d),  # from far outside the grid, along its long axis
+               Camera((-300.0, -200.0, 700.0), (960.0, 800.0, 800.0), (0.0, 0.0, 1.0), 40.0, 48, 24)]
+    jumping = [render(d, grid, camera, Sun(), settings=settings) for camera in cameras]
+    clearance = kernels.brick_clearance
+    assert clearance(kernels.occupancy(d, kernels.BRICK) > 0).max() > 1  # the march has bricks to jump
+    monkeypatch.setattr(kernels, "brick_clearance", lambda occupied: np.ones(np.shape(occupied), np.uint8))
+    walking = [render(d, grid, camera, Sun(), settings=settings) for camera in cameras]
+    for a, b in zip(jumping, walking):
+        assert a.max() > 0.1
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_path_traced_multiple_scattering_converges_and_its_budget_holds():

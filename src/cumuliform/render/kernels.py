@@ -38,12 +38,14 @@ import math
 
 import numpy as np
 from numba import njit, prange
+from scipy import ndimage
 
 from cumuliform.render import sky_kernels as SK
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "brick_exit", "brick_max", "sun_depth_at", "neighbour_contrast", "spread_stride",
+    "render_kernel", "box_interval", "brick_clearance", "brick_exit", "brick_max", "sun_depth_at", "neighbour_contrast",
+    "spread_stride",
 ]
 
 BRICK = 8
@@ -332,6 +334,18 @@ def neighbour_contrast(image):
 def occupancy(density: np.ndarray, brick: int) -> np.ndarray:
     """uint8 per brick: 1 where ``brick_max`` is not 0 (the density is non-negative)."""
     return (brick_max(density, brick) > 0.0).astype(np.uint8)
+
+
+def brick_clearance(occupied: np.ndarray) -> np.ndarray:
+    """uint8 per brick: the Chebyshev distance (in bricks, at most 255) to the nearest brick where ``occupied``
+    is true; 0 there. A ray crosses empty space in jumps of that many bricks less one, not brick by brick (a unit
+    step moves a point by at most one unit along every axis, so every brick it passes is empty): the path
+    tracer's free flights (fig5's frame, small clouds far apart, 8 % less time) and the march's camera rays (an
+    empty grid at 1280 x 720 seen across 30-40 bricks: docs/rendering.md section 8)."""
+    occupied = np.asarray(occupied, dtype=bool)
+    if not occupied.any():
+        return np.full(occupied.shape, 255, dtype=np.uint8)
+    return np.minimum(ndimage.distance_transform_cdt(~occupied, metric="chessboard"), 255).astype(np.uint8)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -654,7 +668,7 @@ def _hg(c, g):
 
 @njit(cache=True, fastmath=True)
 def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below,
-           occ, brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
+           occ, clear, brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
            g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,
            ground_a, ground_b, physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb,
            geo, atm, ap, aerial):
@@ -715,8 +729,9 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
             bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
             by = min(max(int(math.floor(uy / brick)), 0), my - 1)
             bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
-            if occ[bz, by, bx] == 0:
-                t_next = brick_exit(t_lo, t_b, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-6 * h
+            if occ[bz, by, bx] == 0:  # to the brick's exit, or past every brick the clearance says is empty
+                t_next = max(brick_exit(t_lo, t_b, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-6 * h,
+                             t_lo + (clear[bz, by, bx] - 1.0) * brick * h)
                 if t_next >= t_b:
                     break
                 t_lo = t_next
@@ -843,8 +858,8 @@ def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm,
 
 
 @njit(cache=True, fastmath=True, parallel=True)
-def render_kernel(density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, brick, origin, h,
-                  cam_pos, forward, right, true_up, tan_half, width, height, supersample,
+def render_kernel(density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, clear, brick, origin,
+                  h, cam_pos, forward, right, true_up, tan_half, width, height, supersample,
                   sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo,
                   albedo, g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient,
                   step, jitter, seed, min_transmittance, pixels, out, alpha, ground_a, ground_b, physical, sun_z,
@@ -859,7 +874,8 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_c
         J = E_sun sum_o a_o p(cos; c_o g) exp(-b_o tau_sun) + 1/2 [L_sky exp(-k tau_up) + L_below exp(-k tau_down)]
 
     Segments lie on a lattice of spacing ``step`` offset by a per-ray jitter in [0, 1) (0 without jitter), clipped
-    to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly. Each pixel averages
+    to the grid's box and to the ground. Bricks whose occupancy flag is 0 are skipped exactly, in jumps of their
+    ``clear`` distance (``brick_clearance``) less one brick where that is further than their exit. Each pixel averages
     ``supersample`` x ``supersample`` rays through the centres of a regular grid of sub-pixels (a box filter).
     ``alpha`` (height, width) float32 receives each pixel's opacity, 1 - transmittance through the grid (before
     the ground or the sky), averaged like the radiance. ``ground_a``, ``ground_b``: the octaves of the sunlight
@@ -896,7 +912,7 @@ def render_kernel(density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_c
                     u = _hash01(seed, row * supersample + sub_y, col * supersample + sub_x) if jitter else 0.0
                     rr, gg, bb, tt, t0, t1, t2, t3, t4, t5 = _trace(
                         cam_pos[0], cam_pos[1], cam_pos[2], dx * norm, dy * norm, dz * norm, u, phase, density, scale,
-                        tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, brick, origin, h, sun_dir,
+                        tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, clear, brick, origin, h, sun_dir,
                         sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward, g_back, back_weight,
                         oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance, ground_a, ground_b,
                         physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb, geo,

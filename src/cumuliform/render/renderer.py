@@ -484,6 +484,7 @@ def render(
                                        env.below_sun, env.below_sky, env.below_albedo, ground is not None, amb_k,
                                        ground_a, ground_b)
         occ = kernels.occupancy(d, kernels.BRICK)
+        clear = kernels.brick_clearance(occ > 0)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
         alpha = np.empty((camera.height, camera.width), dtype=np.float32)
@@ -491,7 +492,7 @@ def render(
 
         def march(pixels: np.ndarray, supersample: int) -> None:
             kernels.render_kernel(
-                d, k, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, kernels.BRICK, origin, h,
+                d, k, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below, occ, clear, kernels.BRICK, origin, h,
                 camera.position.astype(np.float64), forward, right, true_up,
                 math.tan(math.radians(camera.fov_deg) / 2.0), camera.width, camera.height, supersample,
                 sun_dir, sun_irr, sky_rad, sky is not None, ground is not None, ground_albedo,
@@ -627,7 +628,7 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
     else:  # the unscaled medium: every vertex exact
         f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
     maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
-    clear = scatter.brick_clearance(maj)
+    clear = kernels.brick_clearance(maj > 0.0)
     forward, right, true_up = camera.basis()
 
     def trace(samples: np.ndarray, stream: int) -> np.ndarray:

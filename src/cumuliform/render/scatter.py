@@ -24,7 +24,7 @@ Estimator, per camera path (backward from the camera, sun only):
   below it, splitting above it (the copies wait on a small stack).
 
 Free flights are delta tracking against per-brick majorants (``brick_majorant``), crossing empty bricks in jumps
-(``brick_clearance``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
+(``kernels.brick_clearance``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
 of every pass has its own random stream, seeded from (seed, pass, cell): the image does not depend on the thread
 count. The kernel returns sums and sums of squares per cell, so that the renderer can spend a second pass where
 the first one's paths disagree, and with them the second order alone and the weight window's importance at the
@@ -44,13 +44,12 @@ import math
 
 import numpy as np
 from numba import njit, prange
-from scipy import ndimage
 
 from cumuliform.render import sky_kernels as SK
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit, brick_max,
                                        spread_stride, sun_depth_at)
 
-__all__ = ["brick_clearance", "brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
+__all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
 
 MS_BRICK = 2
 """Edge (voxels) of the bricks whose majorants bound delta tracking. In thick clouds a brick that spans both the
@@ -99,16 +98,6 @@ def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) 
     f = 1.0 - lost * albedo
     g_star = (g_forward - peak) / (1.0 - peak) if peak < 1.0 else 0.0
     return f, albedo * (1.0 - lost) / f, g_star, back_weight / (1.0 - lost)
-
-
-def brick_clearance(maj: np.ndarray) -> np.ndarray:
-    """uint8 per brick: the Chebyshev distance (in bricks, at most 255) to the nearest brick whose majorant is
-    not 0; 0 there. A free flight crosses empty space in jumps of that many bricks, not brick by brick: fig5's
-    frame (small clouds far apart) took 8 % less time, the same paths (docs/rendering.md section 8)."""
-    occupied = maj > 0.0
-    if not occupied.any():
-        return np.full(maj.shape, 255, dtype=np.uint8)
-    return np.minimum(ndimage.distance_transform_cdt(~occupied, metric="chessboard"), 255).astype(np.uint8)
 
 
 def brick_majorant(density: np.ndarray, scale: float, brick: int) -> np.ndarray:
@@ -179,7 +168,7 @@ def _turn(dx, dy, dz, c, phi):
 def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj_scale, brick, origin, h, state):
     """Delta tracking from o along d through the grid's box [lo, hi] against the brick majorants (times
     ``maj_scale``): (t of the collision, or -1 if the ray leaves the box first, state). In an empty brick it
-    jumps ahead by the brick's ``clear`` distance (``brick_clearance``), not just to the brick's exit. ``d`` is a
+    jumps ahead by the brick's ``clear`` distance (``kernels.brick_clearance``), not just to the brick's exit. ``d`` is a
     unit vector."""
     nz, ny, nx = density.shape
     mz, my, mx = maj.shape
