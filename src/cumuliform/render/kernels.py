@@ -41,6 +41,7 @@ from numba import njit, prange
 from scipy import ndimage
 
 from cumuliform.render import sky_kernels as SK
+from cumuliform.render.jit import njit_inlined
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
@@ -120,7 +121,7 @@ def brick_exit(t, t_limit, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick
     return t_exit
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def box_interval(ox, oy, oz, dx, dy, dz, lox, loy, loz, hix, hiy, hiz):
     """Slab test: (t_enter, t_exit) of the ray o + t d with the box [lo, hi]; t_enter > t_exit when it misses."""
     t0, t1 = _slab(float(ox), float(dx), float(lox), float(hix), -1e300, 1e300)
@@ -393,7 +394,7 @@ def _pick(m, a, b, c):
     return c
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux):
     """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order); ``h``
     is the voxel edge (m).
@@ -465,7 +466,7 @@ def _sigma_at(density, scale, z, y, x):
     return scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
     """Optical depth toward the sun from a point with voxel-centre coordinates (uz, uy, ux) (array order); ``h``
     is the voxel edge (m).
@@ -517,7 +518,7 @@ def _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, uz, uy, ux):
     return tq + h * t / 6.0 * (sigma_here + 4.0 * sm + sq)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _ground_sun_depth(gx, gy, tau_p, perm, iperm, sp, sun_occ, density, scale, origin, h, sx, sy, sz):
     """Optical depth toward the sun from ground point (gx, gy, 0): from where the sun ray enters the grid (0 when
     it misses the grid)."""
@@ -585,7 +586,7 @@ def _texel(tile, j0, j1, fy, i0, i1, fx, c):
         (1.0 - fx) * tile[j1, i0, c] + fx * tile[j1, i1, c])
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def tile_albedo(tile, scale, x, y):
     """RGB albedo of a ground tile ``tile`` (ny, nx, 3) repeated every ``scale`` metres, at ground point (x, y):
     bilinear with wrap-around, texel centres at (i + 0.5) scale / nx (``sky.GroundTexture.albedo_at``)."""
@@ -610,7 +611,7 @@ def _level(table, k0, k1, fz, c):
     return (1.0 - fz) * table[k0, c] + fz * table[k1, c]
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _physical_background(ox, oy, oz, dx, dy, dz, t_ground, gsun, gsky, ground_albedo, tile, tile_scale,
                          has_texture, sun_irr, e_sky, skyview, trans_rgb, geo, atm, ap, aerial):
     """Radiance behind the cloud along a ray under the physical sky: the lit ground where the ray meets it
@@ -666,7 +667,7 @@ def _hg(c, g):
     return INV_4PI * (1.0 - g * g) / (d * math.sqrt(d))
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below,
            occ, clear, brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
            g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,

@@ -46,6 +46,7 @@ import numpy as np
 from numba import njit, prange
 
 from cumuliform.render import sky_kernels as SK
+from cumuliform.render.jit import njit_inlined
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit, brick_max,
                                        spread_stride, sun_depth_at)
 
@@ -164,7 +165,7 @@ def _turn(dx, dy, dz, c, phi):
     return ex * n, ey * n, ez * n
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj_scale, brick, origin, h, state):
     """Delta tracking from o along d through the grid's box [lo, hi] against the brick majorants (times
     ``maj_scale``): (t of the collision, or -1 if the ray leaves the box first, state). In an empty brick it
@@ -213,7 +214,7 @@ def _sun_depth(x, y, z, tau_p, perm, iperm, sp, sun_occ, density, scale, origin,
                         (y - origin[1]) * inv_h - 0.5, (x - origin[0]) * inv_h - 0.5)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground, ground_far):
     """(r, g, b) radiance a path leaving the grid at ``o`` along ``d`` finds: the lit ground (bilinear in
     ``below`` inside the grid's footprint, ``ground_far`` outside) where it heads down, else the sky view's."""
@@ -283,7 +284,7 @@ def _importance(f, ts):
     return 1.0 / (1.0 + 0.5 * f * ts)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
              sp, sun_occ, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s,
              physical, skyview, geo, below, has_ground, ground_far, stack):

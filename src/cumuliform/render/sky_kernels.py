@@ -32,6 +32,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from cumuliform.render.jit import njit_inlined
+
 N_LAMBDA = 16
 """Spectral bins: 20 nm wide, centred on 400, 420, ..., 700 nm."""
 
@@ -55,7 +57,7 @@ INV_4PI = 1.0 / (4.0 * math.pi)
 # geometry and profiles
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def densities(h: float, atm: np.ndarray) -> tuple[float, float, float]:
     """Relative densities (Rayleigh, Mie, ozone) at altitude ``h`` above the planet (clamped at 0)."""
     h = max(h, 0.0)
@@ -63,14 +65,14 @@ def densities(h: float, atm: np.ndarray) -> tuple[float, float, float]:
     return math.exp(-h / atm[A_HR]), math.exp(-h / atm[A_HM]), ozone
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def distance_to_top(r: float, mu: float, rt: float) -> float:
     """Distance from radius ``r`` along a ray of zenith cosine ``mu`` to the sphere ``rt`` (r <= rt)."""
     disc = r * r * (mu * mu - 1.0) + rt * rt
     return max(-r * mu + math.sqrt(max(disc, 0.0)), 0.0)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def distance_to_ground(r: float, mu: float, rb: float) -> float:
     """Distance to the planet along the ray, or -1 when the ray misses it."""
     if mu >= 0.0:
@@ -81,7 +83,7 @@ def distance_to_ground(r: float, mu: float, rb: float) -> float:
     return max(-r * mu - math.sqrt(disc), 0.0)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _trans_coords(r: float, mu: float, rb: float, rt: float) -> tuple[float, float]:
     """(x_r, x_mu) in [0, 1] of Bruneton's transmittance parameterisation."""
     big_h = math.sqrt(rt * rt - rb * rb)
@@ -93,7 +95,7 @@ def _trans_coords(r: float, mu: float, rb: float, rt: float) -> tuple[float, flo
     return min(rho / big_h, 1.0), min(max(x_mu, 0.0), 1.0)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _trans_r_mu(x_r: float, x_mu: float, rb: float, rt: float) -> tuple[float, float]:
     """Inverse of ``_trans_coords``."""
     big_h = math.sqrt(rt * rt - rb * rb)
@@ -108,7 +110,7 @@ def _trans_r_mu(x_r: float, x_mu: float, rb: float, rt: float) -> tuple[float, f
     return r, min(max(mu, -1.0), 1.0)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _cell(x: float, n: int) -> tuple[int, float]:
     """Lower index and weight for linear interpolation of samples at ``i / (n - 1)``, clamped."""
     f = min(max(x, 0.0), 1.0) * (n - 1)
@@ -116,7 +118,7 @@ def _cell(x: float, n: int) -> tuple[int, float]:
     return i, f - i
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def column_to_top(trans: np.ndarray, r: float, mu: float, atm: np.ndarray) -> tuple[float, float, float]:
     """Column densities (Rayleigh, Mie, ozone; metres) from radius ``r`` toward ``mu`` to the top (table)."""
     x_r, x_mu = _trans_coords(r, mu, atm[A_RB], atm[A_RT])
@@ -125,7 +127,7 @@ def column_to_top(trans: np.ndarray, r: float, mu: float, atm: np.ndarray) -> tu
     return _lerp2(trans, i, a, j, b, 0), _lerp2(trans, i, a, j, b, 1), _lerp2(trans, i, a, j, b, 2)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _lerp2(table: np.ndarray, i: int, a: float, j: int, b: float, lam: int) -> float:
     """Bilinear interpolation of channel ``lam`` of a ``(ni, nj, C)`` table between ``[i, j]`` and
     ``[i + 1, j + 1]`` with weights ``a``, ``b``."""
@@ -133,7 +135,7 @@ def _lerp2(table: np.ndarray, i: int, a: float, j: int, b: float, lam: int) -> f
             + a * ((1 - b) * table[i + 1, j, lam] + b * table[i + 1, j + 1, lam]))
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def sun_fraction(r: float, mu_s: float, rb: float, sun_radius: float) -> float:
     """Fraction of the sun's disk above the planet's horizon seen from radius ``r`` (a linear ramp across the
     disk's angular diameter; 1 for a point sun well above the horizon)."""
@@ -145,12 +147,12 @@ def sun_fraction(r: float, mu_s: float, rb: float, sun_radius: float) -> float:
     return min(max(0.5 + 0.5 * elevation / sun_radius, 0.0), 1.0)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def rayleigh_phase(nu: float) -> float:
     return 3.0 / (16.0 * math.pi) * (1.0 + nu * nu)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def cornette_shanks_phase(nu: float, g: float) -> float:
     """Cornette & Shanks (1992): a Henyey-Greenstein lobe with a Rayleigh-like ``1 + nu^2`` factor."""
     k = 3.0 / (8.0 * math.pi) * (1.0 - g * g) / (2.0 + g * g)
@@ -232,7 +234,7 @@ def transmittance_rgb_table(trans: np.ndarray, coef: np.ndarray, w: np.ndarray) 
 # in-scattering along a ray
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _tsun_cell(tsun: np.ndarray, r: float, mu: float, atm: np.ndarray) -> tuple[int, float, int, float]:
     x_r, x_mu = _trans_coords(r, mu, atm[A_RB], atm[A_RT])
     i, a = _cell(x_r, tsun.shape[0])
@@ -240,14 +242,14 @@ def _tsun_cell(tsun: np.ndarray, r: float, mu: float, atm: np.ndarray) -> tuple[
     return i, a, j, b
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _ms_cell(ms: np.ndarray, r: float, mu_s: float, atm: np.ndarray) -> tuple[int, float, int, float]:
     i, a = _cell((r - atm[A_RB]) / (atm[A_RT] - atm[A_RB]), ms.shape[0])
     j, b = _cell(0.5 + 0.5 * mu_s, ms.shape[1])
     return i, a, j, b
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _ground_irradiance_cell(gsky: np.ndarray, mu_s: float) -> tuple[int, float]:
     return _cell(0.5 + 0.5 * mu_s, gsky.shape[0])
 
@@ -454,7 +456,7 @@ def ground_sky_irradiance(atm: np.ndarray, coef: np.ndarray, tsun: np.ndarray, m
 # per-view tables (RGB)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _direction(el: float, az: float, hx: float, hy: float) -> tuple[float, float, float]:
     """Unit vector at elevation ``el`` and azimuth ``az`` from the sun's horizontal direction ``(hx, hy)``."""
     ce = math.cos(el)
@@ -463,7 +465,7 @@ def _direction(el: float, az: float, hx: float, hy: float) -> tuple[float, float
     return ce * (ca * hx - sa * hy), ce * (ca * hy + sa * hx), math.sin(el)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def skyview_elevation(v: float, horizon: float) -> float:
     """Elevation of the sky-view row coordinate ``v`` in [0, 1]: ``v = 1/2`` is the planet's horizon (elevation
     ``horizon`` <= 0), and rows pack quadratically toward it (Hillaire 2020's mapping)."""
@@ -474,7 +476,7 @@ def skyview_elevation(v: float, horizon: float) -> float:
     return horizon - (0.5 * math.pi + horizon) * x * x
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def skyview_v(el: float, horizon: float) -> float:
     if el >= horizon:
         return 0.5 + 0.5 * math.sqrt(min((el - horizon) / (0.5 * math.pi - horizon), 1.0))
@@ -508,7 +510,7 @@ def skyview_table(geo: np.ndarray, atm: np.ndarray, coef: np.ndarray, tsun: np.n
     return out
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def ap_elevation(v: float) -> float:
     """Elevation of the aerial-perspective row coordinate ``v`` in [0, 1], packed quadratically toward the
     horizontal (where the haze changes fastest with elevation)."""
@@ -516,7 +518,7 @@ def ap_elevation(v: float) -> float:
     return math.copysign(0.5 * math.pi * x * x, x)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def ap_v(el: float) -> float:
     return 0.5 + 0.5 * math.copysign(math.sqrt(min(abs(el) / (0.5 * math.pi), 1.0)), el)
 
@@ -664,7 +666,7 @@ def rays_kernel(origins: np.ndarray, directions: np.ndarray, distances: np.ndarr
 # per-sample lookups for the renderer (RGB tables; all @njit, scalars in, tuples out)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _azimuth_from_sun(dx: float, dy: float, geo: np.ndarray) -> float:
     """Azimuth of a direction from the sun's vertical plane, in [0, pi]."""
     along = dx * geo[G_HX] + dy * geo[G_HY]
@@ -672,7 +674,7 @@ def _azimuth_from_sun(dx: float, dy: float, geo: np.ndarray) -> float:
     return math.atan2(abs(across), along)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def _bilinear3(table: np.ndarray, fi: float, fk: float, c0: int) -> tuple[float, float, float]:
     """Bilinear interpolation of channels ``c0 .. c0 + 2`` of a ``(ni, nk, C)`` table at fractional indices."""
     ni = table.shape[0]
@@ -686,7 +688,7 @@ def _bilinear3(table: np.ndarray, fi: float, fk: float, c0: int) -> tuple[float,
     return (_lerp2(table, i, a, k, b, c0), _lerp2(table, i, a, k, b, c0 + 1), _lerp2(table, i, a, k, b, c0 + 2))
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def sky_rgb(skyview: np.ndarray, geo: np.ndarray, dx: float, dy: float, dz: float) -> tuple[float, float, float]:
     """Sky radiance seen from the camera toward unit direction ``d`` (no sun disk)."""
     el = math.asin(min(max(dz, -1.0), 1.0))
@@ -695,7 +697,7 @@ def sky_rgb(skyview: np.ndarray, geo: np.ndarray, dx: float, dy: float, dz: floa
     return _bilinear3(skyview, v * (skyview.shape[0] - 1), az / math.pi * (skyview.shape[1] - 1), 0)
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def sun_disk_rgb(trans_rgb: np.ndarray, geo: np.ndarray, atm: np.ndarray, dx: float, dy: float,
                  dz: float) -> tuple[float, float, float]:
     """Radiance of the sun's disk toward unit direction ``d`` from the camera (zero off the disk, or where the
@@ -726,7 +728,7 @@ def sun_disk_rgb(trans_rgb: np.ndarray, geo: np.ndarray, atm: np.ndarray, dx: fl
     return k * tr, k * tg, k * tb
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def aerial_rgb(ap: np.ndarray, geo: np.ndarray, dx: float, dy: float, dz: float,
                distance: float) -> tuple[float, float, float, float, float, float]:
     """(transmittance rgb, in-scattered radiance rgb) from the camera along unit direction ``d`` to ``distance``
@@ -754,7 +756,7 @@ def aerial_rgb(ap: np.ndarray, geo: np.ndarray, dx: float, dy: float, dz: float,
             (1 - c) * _lerp2(lo, i, a, m, b, 5) + c * _lerp2(hi, i, a, m, b, 5))
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def sun_rgb(trans_rgb: np.ndarray, geo: np.ndarray, atm: np.ndarray, px: float, py: float,
             pz: float) -> tuple[float, float, float]:
     """Irradiance of the sun (RGB, on a surface facing it) at scene point ``p``, after the atmosphere and the
@@ -770,7 +772,7 @@ def sun_rgb(trans_rgb: np.ndarray, geo: np.ndarray, atm: np.ndarray, px: float, 
     return frac * tr, frac * tg, frac * tb
 
 
-@njit(cache=True, fastmath=True)
+@njit_inlined
 def skylight_rgb(skylight: np.ndarray, geo: np.ndarray, z: float, field: int) -> tuple[float, float, float]:
     """One skylight field (``SKY_*``) at height ``z`` of the scene, linear between the table's heights."""
     n_z = skylight.shape[0]
