@@ -179,7 +179,7 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
     h, k = 20.0, 100.0
     direction = np.array([-0.5, -0.4, 0.75]) / np.linalg.norm([-0.5, -0.4, 0.75])
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
-    occupancy = kernels.sun_occupancy(d)
+    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
     rng = np.random.default_rng(1)
     nz, ny, nx = d.shape
     errors = []
@@ -205,7 +205,7 @@ def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
     h, k = 20.0, 100.0
     direction = np.array(direction) / np.linalg.norm(direction)
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
-    occupancy = kernels.sun_occupancy(d)
+    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
     nz, ny, nx = d.shape
     points = np.random.default_rng(1).uniform(0, 1, (3000, 3)) * (np.array([nz, ny, nx]) - 1)
     got, want, weight = [], [], []
@@ -242,7 +242,7 @@ def test_sun_depth_sees_through_a_gap_the_sweep_blurs():
     d[np.broadcast_to((np.abs(xx - cut[:, None]) < 1.5)[:, None, :], d.shape)] = 0.0
     d[30:34, 4:8, 36:40] = 1e-3  # a cube above and beside, far from the slab: empty bricks in between
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
-    occupancy = kernels.sun_occupancy(d)
+    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
     full = np.ones_like(occupancy)
     worst_slot, worst_jump = 0.0, 0.0
     seen = []
@@ -375,7 +375,7 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
     settings = RenderSettings(min_transmittance=0.0)
     image = render(d, grid, camera, sun, sky, None, shading="paper", settings=settings)
     tau_p, perm, iperm, sp = _sweep(d, k, h, sun.direction)
-    occupancy = kernels.sun_occupancy(d)
+    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
     nz, ny, nx = d.shape
     lo = grid.origin
     hi = lo + h * np.array([nx, ny, nz])
@@ -636,13 +636,24 @@ def test_brick_majorant_bounds_every_trilinear_sample_in_its_brick():
     from cumuliform.render.scatter import MS_BRICK, brick_majorant
 
     d = blobs(shape=(13, 17, 21))
-    maj = brick_majorant(d, 100.0, MS_BRICK)
+    maj = brick_majorant(kernels.brick_max(d, MS_BRICK), 100.0)
     rng = np.random.default_rng(1)
     u = rng.uniform(-0.5, np.array(d.shape[::-1]) - 0.5, size=(20000, 3))
     sigma = 100.0 * trilinear(d, u)
     b = np.clip(np.floor(u / MS_BRICK).astype(int), 0, np.array(maj.shape[::-1]) - 1)
     assert (sigma <= maj[b[:, 2], b[:, 1], b[:, 0]]).all()
     assert maj.max() <= 100.0 * d.max() * 1.001
+
+
+@pytest.mark.parametrize("shape", [(24, 28, 32), (17, 23, 9), (1, 5, 40)])
+def test_brick_maxima_pooled_from_small_bricks_are_those_of_the_voxels(shape):
+    """One pass over the voxels for the render's three brick sizes: pooled maxima equal direct ones, bytes."""
+    rng = np.random.default_rng(3)
+    d = np.where(rng.uniform(size=shape) < 0.05, rng.uniform(size=shape), 0.0).astype(np.float32)
+    maxima = kernels.brick_maxima(d, (2, 8, 2, 3))
+    assert sorted(maxima) == [2, 3, 8]
+    for brick, got in maxima.items():
+        assert got.dtype == np.float32 and np.array_equal(got, kernels.brick_max(d, brick))
 
 
 def test_brick_clearance_is_the_chebyshev_distance_to_the_nearest_occupied_brick():

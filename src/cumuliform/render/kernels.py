@@ -45,7 +45,8 @@ from cumuliform.render.jit import njit_inlined
 
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "brick_clearance", "brick_exit", "brick_max", "sun_depth_at", "neighbour_contrast",
+    "render_kernel", "box_interval", "brick_clearance", "brick_exit", "brick_max", "brick_maxima", "occupied",
+    "sun_depth_at", "neighbour_contrast",
     "spread_stride",
 ]
 
@@ -332,9 +333,34 @@ def neighbour_contrast(image):
     return out
 
 
+def brick_maxima(density: np.ndarray, bricks: tuple[int, ...]) -> dict[int, np.ndarray]:
+    """``brick_max`` for each brick edge in ``bricks``, with one pass over the voxels: the smallest edge's from
+    them, each multiple m of it by pooling m x m x m of those (brick b of edge mB spans voxels [bmB, (b+1)mB],
+    the union of the small bricks bm .. bm + m - 1). A render needs three (the march's, the sun's and the path
+    tracer's); each pass over fig5's grid took 20-27 ms."""
+    small = min(bricks)
+    out = {small: brick_max(density, small)}
+    for brick in set(bricks) - {small}:
+        if brick % small:
+            out[brick] = brick_max(density, brick)
+            continue
+        m = brick // small
+        fine = out[small]
+        shape = tuple(-(-n // brick) for n in density.shape)
+        padded = np.zeros(tuple(c * m for c in shape), dtype=fine.dtype)
+        padded[:fine.shape[0], :fine.shape[1], :fine.shape[2]] = fine
+        out[brick] = padded.reshape(shape[0], m, shape[1], m, shape[2], m).max(axis=(1, 3, 5))
+    return out
+
+
+def occupied(maxima: np.ndarray) -> np.ndarray:
+    """uint8 per brick: 1 where its ``brick_max`` is not 0 (the density is non-negative)."""
+    return (maxima > 0.0).astype(np.uint8)
+
+
 def occupancy(density: np.ndarray, brick: int) -> np.ndarray:
-    """uint8 per brick: 1 where ``brick_max`` is not 0 (the density is non-negative)."""
-    return (brick_max(density, brick) > 0.0).astype(np.uint8)
+    """``occupied`` of ``brick_max``."""
+    return occupied(brick_max(density, brick))
 
 
 def brick_clearance(occupied: np.ndarray) -> np.ndarray:
@@ -380,7 +406,7 @@ voxels 16.9 %, 10 voxels 5.7 %, 20 voxels 4.1 %, all the way to the grid's face 
 spp, 4 x 4 blocks) 8.2 % -> 3.1 % with 10 voxels (3.9 % with 20). It costs: fig5's frame at 1280 x 720 renders in
 2.3 s against 1.8-1.9 s with 3 voxels (best of three, in turn; docs/rendering.md sections 4 and 8)."""
 SUN_BRICK = 2
-"""Edge (voxels) of the occupancy bricks the march toward the sun skips (``sun_occupancy``)."""
+"""Edge (voxels) of the occupancy bricks the march toward the sun skips (``occupancy(density, SUN_BRICK)``)."""
 NEAR_CUTOFF = 10.0
 """Optical depth after which the march stops (transmittance 5e-5)."""
 
@@ -400,10 +426,10 @@ def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
     is the voxel edge (m).
 
     The first ``NEAR_VOXELS`` toward the sun are marched (midpoint rule, ``NEAR_STEP``), jumping across the empty
-    bricks of ``sun_occ`` (``sun_occupancy``); the rest is the sweep's (``_swept_depth_at`` from where the march
-    ends). In clouds whose voxels are many mean free paths thick the lit skin is thinner than a voxel, and the
-    sweep's interpolation blurs the shadow's edge over its planes (``NEAR_VOXELS``). The march stops once it has
-    counted ``NEAR_CUTOFF`` optical depths."""
+    bricks of ``sun_occ`` (``occupancy`` with ``SUN_BRICK``); the rest is the sweep's (``_swept_depth_at`` from
+    where the march ends). In clouds whose voxels are many mean free paths thick the lit skin is thinner than a
+    voxel, and the sweep's interpolation blurs the shadow's edge over its planes (``NEAR_VOXELS``). The march stops
+    once it has counted ``NEAR_CUTOFF`` optical depths."""
     nz, ny, nx = density.shape
     mz, my, mx = sun_occ.shape
     dz = sp[iperm[0]]
@@ -439,12 +465,6 @@ def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
         if tau > NEAR_CUTOFF:
             return tau
     return tau + _swept_depth_at(tau_p, perm, iperm, sp, density, scale, h, z, y, x)
-
-
-def sun_occupancy(density: np.ndarray) -> np.ndarray:
-    """uint8 per brick of ``SUN_BRICK`` voxels: whether a trilinear sample in it can be non-zero (``occupancy``):
-    where ``sun_depth_at``'s march must sample."""
-    return occupancy(density, SUN_BRICK)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -669,8 +689,8 @@ def _hg(c, g):
 
 @njit_inlined
 def _trace(ox, oy, oz, dx, dy, dz, u, phase, density, scale, tau_p, perm, iperm, sp, sun_occ, tau_up, tau_col, below,
-           occ, clear, brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo, g_forward,
-           g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,
+           occ, clear, brick, origin, h, sun_dir, sun_irr, sky_rad, has_sky, has_ground, ground_albedo, albedo,
+           g_forward, g_back, back_weight, oct_a, oct_b, oct_c, halving, amb_k, use_ambient, step, min_transmittance,
            ground_a, ground_b, physical, sun_z, sky_up_z, e_sky, tile, tile_scale, has_texture, skyview, trans_rgb,
            geo, atm, ap, aerial):
     """(r, g, b, transmittance through the grid, tint) along one unit-direction ray; ``u`` in [0, 1) offsets its

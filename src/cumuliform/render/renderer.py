@@ -466,9 +466,10 @@ def render(
     use_ambient = (sky is not None or ground is not None) and not (path_traced and env.physical)
 
     with _Threads(settings.threads):
+        maxima = kernels.brick_maxima(d, (kernels.SUN_BRICK, kernels.BRICK, scatter.MS_BRICK))
         if sun is not None and float(sun_irr.max()) > 0.0 and k > 0.0:
             tau_p, perm, iperm, sp = _sweep(d, k, h, sun_dir)
-            sun_occ = kernels.sun_occupancy(d)
+            sun_occ = kernels.occupied(maxima[kernels.SUN_BRICK])
         else:
             perm, iperm, sp = _sweep_layout(sun_dir)
             tau_p = np.zeros(tuple(d.shape[a] for a in perm), dtype=np.float32)
@@ -483,7 +484,7 @@ def render(
         below = kernels.below_radiance(tau_p, perm, iperm, sp, sun_occ, d, k, tau_col, origin, h, sun_dir,
                                        env.below_sun, env.below_sky, env.below_albedo, ground is not None, amb_k,
                                        ground_a, ground_b)
-        occ = kernels.occupancy(d, kernels.BRICK)
+        occ = kernels.occupied(maxima[kernels.BRICK])
         clear = kernels.brick_clearance(occ > 0)
         forward, right, true_up = camera.basis()
         out = np.empty((camera.height, camera.width, 3), dtype=np.float32)
@@ -506,8 +507,9 @@ def render(
         if shading == "physical" and settings.antialias and settings.supersample == 1:
             _antialias(out, settings.antialias_budget, settings.antialias_tolerance, march)
         if path_traced:
-            ms, ms_sky = _path_traced(d, k, tau_p, perm, iperm, sp, sun_occ, origin, h, camera, sun_dir,
-                                      float(sun_irr.mean()), settings, alpha, out, env, below, ground is not None)
+            ms, ms_sky = _path_traced(d, k, maxima[scatter.MS_BRICK], tau_p, perm, iperm, sp, sun_occ, origin, h,
+                                      camera, sun_dir, float(sun_irr.mean()), settings, alpha, out, env, below,
+                                      ground is not None)
             if env.physical:
                 out += ms[..., None] * tint[..., :3] + ms_sky * tint[..., 3:]
             else:
@@ -603,8 +605,9 @@ def _worst_first(error: np.ndarray, limit: int, tolerance: float, pixels: int) -
     return order[:min(max(limit, 0), count)]
 
 
-def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, iperm: np.ndarray, sp: np.ndarray,
-                 sun_occ: np.ndarray, origin: np.ndarray, h: float, camera: Camera, sun_dir: np.ndarray,
+def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray, perm: np.ndarray,
+                 iperm: np.ndarray, sp: np.ndarray, sun_occ: np.ndarray, origin: np.ndarray, h: float, camera: Camera,
+                 sun_dir: np.ndarray,
                  sun_weight: float, settings: RenderSettings,
                  alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -627,7 +630,7 @@ def _path_traced(d: np.ndarray, k: float, tau_p: np.ndarray, perm: np.ndarray, i
                                                                   settings.g_back, settings.back_weight)
     else:  # the unscaled medium: every vertex exact
         f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
-    maj = scatter.brick_majorant(d, k, scatter.MS_BRICK)
+    maj = scatter.brick_majorant(maxima, k)  # maxima: kernels.brick_max of bricks of scatter.MS_BRICK
     clear = kernels.brick_clearance(maj > 0.0)
     forward, right, true_up = camera.basis()
 

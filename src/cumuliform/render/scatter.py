@@ -47,7 +47,7 @@ from numba import njit, prange
 
 from cumuliform.render import sky_kernels as SK
 from cumuliform.render.jit import njit_inlined
-from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit, brick_max,
+from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit,
                                        spread_stride, sun_depth_at)
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
@@ -101,10 +101,10 @@ def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) 
     return f, albedo * (1.0 - lost) / f, g_star, back_weight / (1.0 - lost)
 
 
-def brick_majorant(density: np.ndarray, scale: float, brick: int) -> np.ndarray:
-    """float32 per brick: the largest extinction a trilinear sample inside it can take (``kernels.brick_max``),
-    slightly raised."""
-    return (brick_max(density, brick).astype(np.float64) * scale * 1.0001).astype(np.float32)
+def brick_majorant(maxima: np.ndarray, scale: float) -> np.ndarray:
+    """float32 per brick: the largest extinction a trilinear sample inside it can take, from the bricks'
+    ``kernels.brick_max`` of the density, slightly raised."""
+    return (maxima.astype(np.float64) * scale * 1.0001).astype(np.float32)
 
 
 @njit(cache=True, inline="always")
@@ -169,8 +169,8 @@ def _turn(dx, dy, dz, c, phi):
 def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj_scale, brick, origin, h, state):
     """Delta tracking from o along d through the grid's box [lo, hi] against the brick majorants (times
     ``maj_scale``): (t of the collision, or -1 if the ray leaves the box first, state). In an empty brick it
-    jumps ahead by the brick's ``clear`` distance (``kernels.brick_clearance``), not just to the brick's exit. ``d`` is a
-    unit vector."""
+    jumps ahead by the brick's ``clear`` distance (``kernels.brick_clearance``), not just to the brick's exit.
+    ``d`` is a unit vector."""
     nz, ny, nx = density.shape
     mz, my, mx = maj.shape
     inv_h = 1.0 / h
