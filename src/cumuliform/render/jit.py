@@ -7,8 +7,8 @@ the march toward the sun and the path tracer's flights pay it per sample and per
 compiles such a function to be inlined by LLVM into its callers (``forceinline``) and without that reference
 counting (``_nrt=False``, which Numba offers for functions that create no arrays; it refuses to compile one that
 allocates). Every function so compiled only reads arrays its caller holds and returns scalars, never an array.
-Measured in turn on fig5's frame (docs/rendering.md section 8): the march 0.90-1.08 s -> 0.61-0.71 s, the path
-tracer 0.83-1.11 s -> 0.68-0.73 s, the same images.
+Measured in turn on fig5's frame (docs/rendering.md section 8, best of 5, three rounds): the march 1.10-1.35 s ->
+0.62-0.77 s, the path tracer 0.83-0.86 s -> 0.69-0.71 s, the same images.
 """
 
 from __future__ import annotations
