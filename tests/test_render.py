@@ -179,7 +179,7 @@ def test_per_sample_sun_depth_matches_a_march_between_voxel_centres():
     h, k = 20.0, 100.0
     direction = np.array([-0.5, -0.4, 0.75]) / np.linalg.norm([-0.5, -0.4, 0.75])
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
-    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
+    occupancy = kernels.occupied(kernels.brick_max(d, kernels.SUN_BRICK))
     rng = np.random.default_rng(1)
     nz, ny, nx = d.shape
     errors = []
@@ -205,7 +205,7 @@ def test_sun_transmittance_keeps_its_mean_in_clouds_thick_per_voxel(direction):
     h, k = 20.0, 100.0
     direction = np.array(direction) / np.linalg.norm(direction)
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
-    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
+    occupancy = kernels.occupied(kernels.brick_max(d, kernels.SUN_BRICK))
     nz, ny, nx = d.shape
     points = np.random.default_rng(1).uniform(0, 1, (3000, 3)) * (np.array([nz, ny, nx]) - 1)
     got, want, weight = [], [], []
@@ -242,7 +242,7 @@ def test_sun_depth_sees_through_a_gap_the_sweep_blurs():
     d[np.broadcast_to((np.abs(xx - cut[:, None]) < 1.5)[:, None, :], d.shape)] = 0.0
     d[30:34, 4:8, 36:40] = 1e-3  # a cube above and beside, far from the slab: empty bricks in between
     tau_p, perm, iperm, sp = _sweep(d, k, h, direction)
-    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
+    occupancy = kernels.occupied(kernels.brick_max(d, kernels.SUN_BRICK))
     full = np.ones_like(occupancy)
     worst_slot, worst_jump = 0.0, 0.0
     seen = []
@@ -375,7 +375,7 @@ def test_paper_shading_is_back_to_front_blending_of_voxel_slices():
     settings = RenderSettings(min_transmittance=0.0)
     image = render(d, grid, camera, sun, sky, None, shading="paper", settings=settings)
     tau_p, perm, iperm, sp = _sweep(d, k, h, sun.direction)
-    occupancy = kernels.occupancy(d, kernels.SUN_BRICK)
+    occupancy = kernels.occupied(kernels.brick_max(d, kernels.SUN_BRICK))
     nz, ny, nx = d.shape
     lo = grid.origin
     hi = lo + h * np.array([nx, ny, nz])
@@ -682,7 +682,7 @@ def test_rays_jumping_over_empty_bricks_see_what_a_brick_by_brick_walk_sees(monk
                Camera((-300.0, -200.0, 700.0), (960.0, 800.0, 800.0), (0.0, 0.0, 1.0), 40.0, 48, 24)]
     jumping = [render(d, grid, camera, Sun(), settings=settings) for camera in cameras]
     clearance = kernels.brick_clearance
-    assert clearance(kernels.occupancy(d, kernels.BRICK) > 0).max() > 1  # the march has bricks to jump
+    assert clearance(kernels.brick_max(d, kernels.BRICK) > 0).max() > 1  # the march has bricks to jump
     monkeypatch.setattr(kernels, "brick_clearance", lambda occupied: np.ones(np.shape(occupied), np.uint8))
     walking = [render(d, grid, camera, Sun(), settings=settings) for camera in cameras]
     for a, b in zip(jumping, walking):

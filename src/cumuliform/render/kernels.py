@@ -19,8 +19,9 @@ Kernels:
 * ``column_optical_depth``: optical depth straight up, and of whole columns (the ambient light's occlusion).
 * ``march_optical_depth``: the same optical depths as the sweep by marching a ray per voxel (slow; the tests'
   reference).
-* ``occupancy``: one flag per brick of ``BRICK`` voxels: whether any trilinear sample inside the brick can be
-  non-zero. The camera march skips empty bricks.
+* ``brick_maxima`` and ``occupied``: per brick, the largest value a trilinear sample inside it can take, and
+  whether that is non-zero. The camera march skips empty bricks of ``BRICK`` voxels, the march toward the sun
+  those of ``SUN_BRICK``; ``brick_clearance`` says how far a ray may jump.
 * ``below_radiance``: per grid column, the radiance reaching cloud bases from below (lit ground, or sky).
 * ``render_kernel``: the camera ray march (``_trace`` per ray), parallel over image rows.
 
@@ -44,10 +45,9 @@ from cumuliform.render import sky_kernels as SK
 from cumuliform.render.jit import njit_inlined
 
 __all__ = [
-    "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "occupancy", "below_radiance",
-    "render_kernel", "box_interval", "brick_clearance", "brick_exit", "brick_max", "brick_maxima", "occupied",
-    "sun_depth_at", "neighbour_contrast",
-    "spread_stride",
+    "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "below_radiance", "render_kernel",
+    "box_interval", "brick_clearance", "brick_exit", "brick_max", "brick_maxima", "occupied", "sun_depth_at",
+    "neighbour_contrast", "spread_stride",
 ]
 
 BRICK = 8
@@ -358,10 +358,6 @@ def occupied(maxima: np.ndarray) -> np.ndarray:
     return (maxima > 0.0).astype(np.uint8)
 
 
-def occupancy(density: np.ndarray, brick: int) -> np.ndarray:
-    """``occupied`` of ``brick_max``."""
-    return occupied(brick_max(density, brick))
-
 
 def brick_clearance(occupied: np.ndarray) -> np.ndarray:
     """uint8 per brick: the Chebyshev distance (in bricks, at most 255) to the nearest brick where ``occupied``
@@ -403,10 +399,10 @@ before, so a shadow's edge spreads over its planes; where the sun grazes a cloud
 (the silver lining seen toward the sun) the lit rim then takes the core's optical depth. Against Mitsuba's single
 scattering of fig6 seen toward the sun (2 x 256 spp, relative RMSE with its noise removed): 3 voxels 26.7 %, 6
 voxels 16.9 %, 10 voxels 5.7 %, 20 voxels 4.1 %, all the way to the grid's face 4.1 %; the whole light (2 x 64
-spp, 4 x 4 blocks) 8.2 % -> 3.1 % with 10 voxels (3.9 % with 20). It costs: fig5's frame at 1280 x 720 renders in
-2.3 s against 1.8-1.9 s with 3 voxels (best of three, in turn; docs/rendering.md sections 4 and 8)."""
+spp, 4 x 4 blocks) 8.2 % -> 3.1 % with 10 voxels (3.9 % with 20). When it was measured (before ``njit_inlined``),
+fig5's frame at 1280 x 720 rendered in 2.3 s against 1.8-1.9 s with 3 voxels (docs/rendering.md sections 4, 8)."""
 SUN_BRICK = 2
-"""Edge (voxels) of the occupancy bricks the march toward the sun skips (``occupancy(density, SUN_BRICK)``)."""
+"""Edge (voxels) of the occupancy bricks the march toward the sun skips (``occupied`` of their ``brick_max``)."""
 NEAR_CUTOFF = 10.0
 """Optical depth after which the march stops (transmittance 5e-5)."""
 
@@ -426,7 +422,7 @@ def sun_depth_at(tau_p, perm, iperm, sp, sun_occ, density, scale, h, uz, uy, ux)
     is the voxel edge (m).
 
     The first ``NEAR_VOXELS`` toward the sun are marched (midpoint rule, ``NEAR_STEP``), jumping across the empty
-    bricks of ``sun_occ`` (``occupancy`` with ``SUN_BRICK``); the rest is the sweep's (``_swept_depth_at`` from
+    bricks of ``sun_occ`` (``occupied`` bricks of ``SUN_BRICK``); the rest is the sweep's (``_swept_depth_at`` from
     where the march ends). In clouds whose voxels are many mean free paths thick the lit skin is thinner than a
     voxel, and the sweep's interpolation blurs the shadow's edge over its planes (``NEAR_VOXELS``). The march stops
     once it has counted ``NEAR_CUTOFF`` optical depths."""

@@ -607,9 +607,8 @@ def _worst_first(error: np.ndarray, limit: int, tolerance: float, pixels: int) -
 
 def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray, perm: np.ndarray,
                  iperm: np.ndarray, sp: np.ndarray, sun_occ: np.ndarray, origin: np.ndarray, h: float, camera: Camera,
-                 sun_dir: np.ndarray,
-                 sun_weight: float, settings: RenderSettings,
-                 alpha: np.ndarray, march: np.ndarray, env: _Environment, below: np.ndarray,
+                 sun_dir: np.ndarray, sun_weight: float, settings: RenderSettings, alpha: np.ndarray,
+                 march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
     of n x n pixels, smoothed per unit opacity by local planes against a guide and the opacity (``_local_linear``:
