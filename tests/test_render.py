@@ -731,6 +731,30 @@ def test_delta_m_walk_agrees_with_the_exact_estimator():
     assert noise(scaled) < noise(exact)
 
 
+def test_delta_m_walk_keeps_the_shadowed_body_of_a_dense_cloud_dark():
+    """Seen toward the sun, a cloud of 20 optical depths per voxel (as the splatted ones are): the delta-M walk's
+    multiple scattering on the shadowed half of its pixels within 8 % of the exact estimator's. The scaled walk
+    truncates the forward peak, through which the light leaving the dark side toward the camera scattered last:
+    with half of the peak taken out the body was 12.1 +- 0.8 % too bright here (16 seeds), with 0.35 of it
+    2.6 +- 1.1 %. Eight seeds, because the scaled walk's estimate of the body moves by 4 % from seed to seed."""
+    d = blobs(shape=(40, 24, 24), centres=((0.5, 0.5, 0.5, 0.4, 1e-2),))
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 32, 32, density=d, fov_deg=30.0)
+    sun = Sun(direction=(0.3, 0.85, 0.42))  # behind the cloud: the camera sees its shadowed side and rims
+    base = RenderSettings(antialias=False, ms_filter=0.0, jitter=False, ms_samples=1024, ms_paths=10**7)
+    single = render(d, grid, camera, sun, settings=base.replace(multiple_scattering=False))
+    lit = single.mean(axis=2)
+    body = (lit > 0) & (lit < np.median(lit[lit > 0]))
+
+    def multiple(seeds: range, **settings: object) -> np.ndarray:  # the seeds' mean, per pixel
+        return sum(render(d, grid, camera, sun, settings=base.replace(seed=s, **settings)) - single
+                   for s in seeds).mean(axis=2) / len(seeds)
+
+    scaled, exact = multiple(range(1, 9)), multiple(range(1, 3), ms_delta_m=False, ms_samples=2048)
+    assert scaled[body].mean() / exact[body].mean() == pytest.approx(1.0, abs=0.08)
+    assert scaled[lit > 0].mean() / exact[lit > 0].mean() == pytest.approx(1.0, abs=0.03)
+
+
 def test_mis_directions_estimate_the_second_order_phase_product():
     """The first vertex's directions, drawn from the phase function around the view or around the sun (one-sample
     MIS): the mean of weight x phase(sun . e) equals the integral of phase(d . e) phase(s . e) over the sphere

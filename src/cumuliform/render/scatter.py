@@ -70,11 +70,13 @@ SECOND_ORDER_SPLITS = 1
 """Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
 second-order variance for 10-25 % more time)."""
 
-DELTA_FRACTION = 0.5
-"""The share of delta-M's forward peak (g_forward^2) taken out of the forward lobe: with all of it the scaled walk
-was 3-4 % too bright toward the sun on the primitive and 17 % on fig6 (its one-pixel rims; the exact estimator
-within 1 % of Mitsuba's there); with half, every view's mean is within 3 % of Mitsuba's, at 1.2-2x the
-variance of the full scaling (docs/rendering.md section 4.1; 0.7 left fig6 from below 6-7 % too bright)."""
+DELTA_FRACTION = 0.35
+"""The share of delta-M's forward peak (g_forward^2) taken out of the forward lobe. All of it made the scaled walk
+3-4 % too bright toward the sun on the primitive and 17 % on fig6 (its one-pixel rims). Half of it kept every
+view's mean within 3 % of Mitsuba's but made the shadowed body of a dense cloud seen toward the sun or from below
+(fig6's; a single blob of 20 optical depths per voxel) 14-31 % too bright against the exact estimator; 0.35 takes
+that to 2-4 % at the benchmark's size, for 0.14 points more error over its nine views (docs/rendering.md
+section 4.1)."""
 
 DELTA_M_FROM = 2
 """The first vertex of the delta-M-scaled walk (docs/rendering.md section 4.1; 3 made the views 4-11 % too bright:
