@@ -6,7 +6,9 @@ Prints one JSON object. Goals (issue 12, 2-core machine):
   Mitsuba 3 ``volpath`` multiple scattering (max_depth 512, no Russian roulette, albedo 0.99), linear radiance
   over the cloud's pixels (opacity > 5 %), the reference's own noise removed in quadrature, on three thick clouds
   (``make_volumes``) seen from the side, toward the sun and from below (``views``), sun only (no sky, no ground);
-* speed: splat + render of fig5's last step at 1280x720 under 2 s; at least 20x faster than Mitsuba's
+* speed: splat + render of fig5's last step at 1280x720 under 2 s (the default frame is also timed in turn with a
+  fixed reference march, ``against_reference``: the ratio says how fast the frame is on this shared machine
+  whatever its load at the moment); at least 20x faster than Mitsuba's
   ``llvm_ad_rgb`` at equal error (Mitsuba's sample count interpolated to our error: an unbiased renderer's error
   against the noise-free reference is its noise, which falls as 1/sqrt(spp));
 * anti-aliasing: at 160x90 the default image within 5 % relative RMSE of a 4x4 supersampled one, at no more than
@@ -319,6 +321,47 @@ def _fig5(threads: int):
     return scene, grid, frame_density
 
 
+@numba.njit(cache=True, fastmath=True, parallel=True)
+def _reference_march(field: np.ndarray, width: int, height: int, steps: int) -> float:
+    """The floor of a ray march with no cloud in it: per pixel of a width x height image, ``steps`` trilinear
+    reads of ``field`` along a straight ray and an exp each (what every march sample does, without the cloud's
+    logic). Timed in the same run as the frame, it says how fast this shared machine is at the moment."""
+    n = field.shape[0]
+    total = 0.0
+    for p in numba.prange(width * height):
+        x0 = (p % width) * (n - 2.0) / width
+        y0 = (p // width) * (n - 2.0) / height
+        t = 1.0
+        for i in range(steps):
+            z = i * (n - 2.0) / steps
+            x = (x0 + 0.37 * z) % (n - 2.0)
+            y = (y0 + 0.21 * z) % (n - 2.0)
+            ix, iy, iz = int(x), int(y), int(z)
+            fx, fy, fz = x - ix, y - iy, z - iz
+            c00 = field[iz, iy, ix] * (1 - fx) + field[iz, iy, ix + 1] * fx
+            c01 = field[iz, iy + 1, ix] * (1 - fx) + field[iz, iy + 1, ix + 1] * fx
+            c10 = field[iz + 1, iy, ix] * (1 - fx) + field[iz + 1, iy, ix + 1] * fx
+            c11 = field[iz + 1, iy + 1, ix] * (1 - fx) + field[iz + 1, iy + 1, ix + 1] * fx
+            t *= math.exp(-1e-3 * ((c00 * (1 - fy) + c01 * fy) * (1 - fz) + (c10 * (1 - fy) + c11 * fy) * fz))
+        total += t
+    return total
+
+
+REFERENCE_STEPS = 24
+"""Samples per ray of the same-run reference march (0.3-0.5 s at 1280 x 720 on this 2-core machine)."""
+
+
+def against_reference(repeat: int, work: Callable[[], object]) -> dict:
+    """``work`` and the reference march in turn, ``repeat`` times: the best of each (seconds) and the median of
+    their ratios pair by pair (a load that comes and goes slows both of a pair alike)."""
+    field = np.random.default_rng(0).random((128, 128, 128), dtype=np.float32)
+    _reference_march(field, 16, 9, 4)  # compiled first
+    pairs = [(best_of(1, work)[0], best_of(1, lambda: _reference_march(field, 1280, 720, REFERENCE_STEPS))[0])
+             for _ in range(repeat)]
+    return {"best_s": round(min(p[0] for p in pairs), 4), "reference_march_best_s": round(min(p[1] for p in pairs), 4),
+            "over_reference_median": round(float(np.median([p[0] / p[1] for p in pairs])), 3)}
+
+
 def timing(repeat: int) -> dict:
     """Splat + render of fig5's last step at 1280x720, the scene's side view and sun, default settings, under the
     physical sky (the default) and the uniform one in the same run; the sky's tables (built once per run) apart."""
@@ -344,6 +387,9 @@ def timing(repeat: int) -> dict:
         seconds, _ = best_of(repeat, lambda: render(density, grid, camera, *lights, shading, settings))
         out[f"render_{label}_s"] = round(seconds, 4)
     out["splat_plus_render_s"] = round(splat_s + out["render_path_physical_sky_s"], 4)
+    # the default frame again, in turn with the reference march: the machine's speed at the moment
+    paired = against_reference(repeat, lambda: render(density, grid, camera, *physical, "physical", RenderSettings()))
+    out["render_path_physical_sky_against_reference"] = paired
     out["splat_plus_render_uniform_sky_s"] = round(splat_s + out["render_path_uniform_sky_s"], 4)
     out["after_load_average_1min"] = os.getloadavg()[0]
     return out
