@@ -74,8 +74,8 @@ DELTA_FRACTION = 0.35
 """The share of delta-M's forward peak (g_forward^2) taken out of the forward lobe. All of it made the scaled walk
 3-4 % too bright toward the sun on the primitive and 17 % on fig6 (its one-pixel rims). Half of it kept every
 view's mean within 3 % of Mitsuba's but made the shadowed body of a dense cloud seen toward the sun or from below
-(fig6's; a single blob of 20 optical depths per voxel) 14-31 % too bright against the exact estimator; 0.35 takes
-that to 2-4 % at the benchmark's size, for 0.14 points more error over its nine views (docs/rendering.md
+too bright against the exact estimator (fig6's 22-24 %, a single blob of 20 optical depths per voxel 12 %);
+0.35 takes that to 2-4 %, for 0.14 points more error over the nine accuracy views (docs/rendering.md
 section 4.1)."""
 
 DELTA_M_FROM = 2
