@@ -6,7 +6,7 @@ Prints one JSON object. Goals (issue 12, 2-core machine):
   Mitsuba 3 ``volpath`` multiple scattering (max_depth 512, no Russian roulette, albedo 0.99), linear radiance
   over the cloud's pixels (opacity > 5 %), the reference's own noise removed in quadrature, on three thick clouds
   (``make_volumes``) seen from the side, toward the sun and from below (``views``), sun only (no sky, no ground);
-* speed: splat + render of fig5's last step at 1280x720 under 2 s (the default frame is also timed in turn with a
+* speed: splat + render of fig5's last step at 1280x720 under 2 s (the default frame is timed in turn with a
   fixed reference march, ``against_reference``: the ratio says how fast the frame is on this shared machine
   whatever its load at the moment); at least 20x faster than Mitsuba's
   ``llvm_ad_rgb`` at equal error (Mitsuba's sample count interpolated to our error: an unbiased renderer's error
@@ -384,12 +384,18 @@ def timing(repeat: int) -> dict:
             ("octaves_uniform_sky", uniform, "physical", RenderSettings(ms_model="octaves")),
             ("paper_uniform_sky", uniform, "paper", RenderSettings())):
         render(density, grid, camera.with_size(64, 36), *lights, shading, settings)
-        seconds, _ = best_of(repeat, lambda: render(density, grid, camera, *lights, shading, settings))
+
+        def frame() -> np.ndarray:
+            return render(density, grid, camera, *lights, shading, settings)
+
+        if label == "path_physical_sky":  # the goal's frame, in turn with the reference march
+            paired = against_reference(repeat, frame)
+            out["render_path_physical_sky_against_reference"] = paired
+            seconds = paired["best_s"]
+        else:
+            seconds = best_of(repeat, frame)[0]
         out[f"render_{label}_s"] = round(seconds, 4)
     out["splat_plus_render_s"] = round(splat_s + out["render_path_physical_sky_s"], 4)
-    # the default frame again, in turn with the reference march: the machine's speed at the moment
-    paired = against_reference(repeat, lambda: render(density, grid, camera, *physical, "physical", RenderSettings()))
-    out["render_path_physical_sky_against_reference"] = paired
     out["splat_plus_render_uniform_sky_s"] = round(splat_s + out["render_path_uniform_sky_s"], 4)
     out["after_load_average_1min"] = os.getloadavg()[0]
     return out

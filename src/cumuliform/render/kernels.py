@@ -358,7 +358,6 @@ def occupied(maxima: np.ndarray) -> np.ndarray:
     return (maxima > 0.0).astype(np.uint8)
 
 
-
 def brick_clearance(occupied: np.ndarray) -> np.ndarray:
     """uint8 per brick: the Chebyshev distance (in bricks, at most 255) to the nearest brick where ``occupied``
     is true; 0 there. A ray crosses empty space in jumps of that many bricks less one, not brick by brick (a unit
