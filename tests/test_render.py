@@ -731,6 +731,88 @@ def test_delta_m_walk_agrees_with_the_exact_estimator():
     assert noise(scaled) < noise(exact)
 
 
+def test_pooling_the_third_vertex_keeps_each_cubes_light_and_shares_it_by_weight(monkeypatch):
+    """``_pool_third_vertex``: every cube of space keeps the sum of its paths' tails (a ratio of sums; a mean of
+    each path's tail over its weight would change it here, where the tails grow with the weights), each path gets
+    its cube's tails in proportion to its weight times importance, the paths with no third vertex and the light
+    found before it stay as they were, and where the paths are sparse the cubes grow."""
+    import cumuliform.render.renderer as renderer
+    from cumuliform.render import scatter as S
+
+    rng = np.random.default_rng(11)
+    n = 4000
+    paths = np.zeros((n, S.PATH_FIELDS), dtype=np.float32)
+    origin, h = np.array([100.0, -50.0, 600.0]), 20.0
+    paths[:, S.PATH_X3:S.PATH_X3 + 3] = origin + h * rng.uniform(0.0, 4.0, (n, 3))
+    weight = rng.uniform(0.1, 2.0, n)
+    weight[::5] = 0.0  # no third vertex
+    paths[:, S.PATH_WEIGHT3] = weight
+    paths[:, S.PATH_IMPORTANCE3] = rng.uniform(0.2, 1.0, n)
+    paths[:, S.PATH_TAIL_SUN] = np.where(weight > 0, weight**2 * rng.exponential(1.0, n), 0.0)
+    paths[:, S.PATH_TAIL_SKY:S.PATH_TAIL_SKY + 3] = paths[:, [S.PATH_TAIL_SUN]] * [0.1, 0.2, 0.3]
+    before = rng.uniform(0.0, 0.5, n)  # the light of the first three vertices
+    paths[:, S.PATH_SUN] = before + paths[:, S.PATH_TAIL_SUN]
+    paths[:, S.PATH_SKY:S.PATH_SKY + 3] = paths[:, S.PATH_TAIL_SKY:S.PATH_TAIL_SKY + 3]
+    original = paths.copy()
+    monkeypatch.setattr(renderer, "POOL_PATHS", 1.0)  # 3,200 paths in 64 voxels: one-voxel cubes
+    renderer._pool_third_vertex(paths, origin, h)
+    cube = np.floor((original[:, S.PATH_X3:S.PATH_X3 + 3] - origin) / h).astype(int) @ [1, 4, 16]
+    has = weight > 0
+    share = weight * original[:, S.PATH_IMPORTANCE3]
+    tail = paths[:, S.PATH_SUN] - before
+    for c in np.unique(cube[has])[:10]:
+        mine = has & (cube == c)
+        assert tail[mine].sum() == pytest.approx(original[mine, S.PATH_TAIL_SUN].sum(), rel=1e-4)
+        np.testing.assert_allclose(tail[mine] / share[mine], (tail[mine] / share[mine]).mean(), rtol=1e-4)
+        ratios = original[mine, S.PATH_TAIL_SUN] / share[mine]
+        assert abs((share[mine] * ratios.mean()).sum() / tail[mine].sum() - 1.0) > 1e-3  # a mean of ratios
+    np.testing.assert_array_equal(paths[~has], original[~has])
+    assert paths[:, S.PATH_SKY + 2].sum() == pytest.approx(original[:, S.PATH_SKY + 2].sum(), rel=1e-4)
+    monkeypatch.setattr(renderer, "POOL_PATHS", 1e6)  # sparse: the cube takes all of them
+    pooled = original.copy()
+    renderer._pool_third_vertex(pooled, origin, h)
+    ratio = (pooled[has, S.PATH_SUN] - before[has]) / share[has]
+    np.testing.assert_allclose(ratio, ratio.mean(), rtol=1e-4)
+
+
+def test_pooled_tails_take_noise_out_of_the_multiple_scattering():
+    """On a thick cloud, pooling the light beyond the third vertex (default) against each path's own walk: the
+    same mean within 2 %, with less noise (two seeds' difference, unfiltered: 0.57-0.62x measured here)."""
+    d = blobs(centres=((0.45, 0.5, 0.5, 0.35, 2e-3),))
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 24, 20, density=d)
+    base = RenderSettings(antialias=False, ms_filter=0.0, jitter=False, ms_samples=64)
+    single = render(d, grid, camera, Sun(), settings=base.replace(multiple_scattering=False))
+    pairs = {pool: [render(d, grid, camera, Sun(), settings=base.replace(seed=s, ms_pool=pool)) - single
+                    for s in (1, 2)] for pool in (True, False)}
+    noise = {pool: float(np.sqrt(np.mean((a - b) ** 2))) for pool, (a, b) in pairs.items()}
+    mean = {pool: float((a + b).mean()) for pool, (a, b) in pairs.items()}
+    assert mean[True] / mean[False] == pytest.approx(1.0, abs=0.02)
+    assert noise[True] < 0.75 * noise[False]
+
+
+def test_a_thin_clouds_paths_are_drawn_again_until_they_collide(monkeypatch):
+    """Through a cloud of opacity 0.1-0.3 most camera rays cross it without a collision; drawn again (up to
+    ``FIRST_COLLISION_TRIES`` rays), the paths estimate the light per unit opacity with less noise and the same
+    mean as one ray a path (each collided path over the march's opacity; within 0.6 % measured)."""
+    from cumuliform.render import scatter
+
+    d = blobs(centres=((0.5, 0.5, 0.5, 0.35, 6e-5),))
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 24, 20, density=d)
+    base = RenderSettings(antialias=False, ms_filter=0.0, jitter=False, ms_samples=256)
+    single = render(d, grid, camera, Sun(), settings=base.replace(multiple_scattering=False))
+
+    def pair(tries: int) -> list[np.ndarray]:
+        monkeypatch.setattr(scatter, "FIRST_COLLISION_TRIES", tries)
+        return [render(d, grid, camera, Sun(), settings=base.replace(seed=s)) - single for s in (1, 2)]
+
+    again, once = pair(4), pair(1)
+    noise = lambda p: float(np.sqrt(np.mean((p[0] - p[1]) ** 2)))  # noqa: E731
+    assert float((again[0] + again[1]).mean()) / float((once[0] + once[1]).mean()) == pytest.approx(1.0, abs=0.04)
+    assert noise(again) < 0.85 * noise(once)  # 0.75x measured
+
+
 def test_delta_m_walk_keeps_the_shadowed_body_of_a_dense_cloud_dark():
     """Seen toward the sun, a cloud of 20 optical depths per voxel (as the splatted ones are): the delta-M walk's
     multiple scattering on the shadowed half of its pixels within 8 % of the exact estimator's. The scaled walk
@@ -842,7 +924,7 @@ def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data
     alpha = np.tile(np.linspace(0.1, 1.0, cols), (rows, 1))
     per_alpha = 2.0 + 0.4 * guide
     quiet = np.full((rows, cols), 1e-6)
-    line, doubled = _local_linear([alpha * per_alpha, 2.0 * alpha * per_alpha], alpha, guide, 1.5, per_alpha, quiet)
+    line, doubled = _local_linear([per_alpha, 2.0 * per_alpha], alpha, guide, 1.5, per_alpha, quiet)
     np.testing.assert_allclose(line, per_alpha, rtol=1e-3)
     np.testing.assert_allclose(doubled, 2.0 * line, rtol=1e-5)
     offsets = np.arange(-2, 3)
@@ -857,7 +939,7 @@ def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data
     steep = np.tile(np.linspace(0.0, 1.0, 5).tolist() + [2.5] + [-8.0] * 6, (rows, 1))
     light = np.where(cloud > 0, 1.0 + 0.3 * steep, 0.0)
     light[:, 5] = 1.2
-    (fit,) = _local_linear([cloud * light], cloud, steep, 1.5, light, np.full((rows, cols), 1.0))
+    (fit,) = _local_linear([light], cloud, steep, 1.5, light, np.full((rows, cols), 1.0))
     assert fit.max() <= 1.3 + 1e-6  # unclamped, the line reads 1.33 in the clear cell beside the silhouette
     assert (fit[:, :6] >= 1.0 - 1e-6).all()
 
@@ -874,10 +956,10 @@ def test_the_multiple_scattering_filter_follows_the_light_across_a_silhouettes_o
     guide = np.zeros((rows, cols))
     per_alpha = 3.0 - 2.0 * alpha  # brighter per unit opacity where the cloud is thin
     noisy = np.full((rows, cols), 1.0)  # estimates this far apart still mix
-    (fit,) = renderer._local_linear([alpha * per_alpha], alpha, guide, 1.5, per_alpha, noisy)
+    (fit,) = renderer._local_linear([per_alpha], alpha, guide, 1.5, per_alpha, noisy)
     np.testing.assert_allclose(fit, per_alpha, rtol=0.035)  # the opacity's ridge leaves 3 % at the outer cell
     monkeypatch.setattr(renderer, "MS_FILTER_OPACITY_RIDGE", 1e9)
-    (flat,) = renderer._local_linear([alpha * per_alpha], alpha, guide, 1.5, per_alpha, noisy)
+    (flat,) = renderer._local_linear([per_alpha], alpha, guide, 1.5, per_alpha, noisy)
     assert (flat[:, 0] / per_alpha[:, 0] < 0.8).all() and (flat[:, 3] / per_alpha[:, 3] > 1.1).all()
 
 

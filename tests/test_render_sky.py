@@ -48,12 +48,15 @@ def test_the_uniform_model_keeps_the_frames_before_the_sky_table():
     this project's 2-core x86-64 machines: first rendered before the [sky] table (commit ddfe712), so that the
     uniform sky's code path kept its bytes through it; rendered again when the path tracer's estimator, the
     sun's transmittance and the anti-aliasing changed on purpose (docs/rendering.md section 4). Fastmath kernels
-    may round differently on another CPU family; there, regenerate the file (the loop below, saved instead of
-    compared)."""
+    may round differently on another CPU: the path tracer's frame, rendered again on an AMD EPYC machine, had
+    0.15 % of its values one float32 unit in the last place off the file's. So a value may be off by a few units,
+    where a real change moves many by far more (``ms_filter`` 1 % smaller: 42 % of the values over 8 units, up to
+    90,000); to regenerate the file, save the loop's images instead of comparing them."""
     golden = np.load(GOLDEN)
     for name, (args, kwargs) in golden_cases().items():
         image = render(*args, **kwargs)
-        assert image.tobytes() == golden[name].tobytes(), name
+        assert image.shape == golden[name].shape and image.dtype == golden[name].dtype, name
+        np.testing.assert_array_max_ulp(image, golden[name], maxulp=8)
 
 
 def test_uniform_scene_lights_are_the_render_tables():

@@ -34,6 +34,7 @@ from cumuliform.noise import save_map_png
 from cumuliform.outputs import Manifest, OutputLock, sweep_temp_files
 from cumuliform.render.params import RenderParams
 from cumuliform.render.registry import RENDERERS
+from cumuliform.render.renderer import ms_path_budget
 from cumuliform.report import run_stats, save_counts_plot
 from cumuliform.scene import Scene
 from cumuliform.volume import splat_bytes
@@ -92,11 +93,13 @@ def memory_estimate(job: FrameJob, threads: int, workers: int = 0) -> dict[str, 
     the run: the simulation, and on a cluster the frames arriving from ``workers`` workers. Serial runs
     (``workers=0``) compute frames in the driver. Every item comes from the module that allocates it."""
     sizes = job.sizes()
+    params = job.params
+    paths = ms_path_budget(params.width, params.height, params.settings()) if params.shading == "physical" else 0
     per_particle = sum(FIELD_BYTES[name] for name in ("positions", "cloud_water", "weights"))
     worker = {
         "step_buffers": per_particle * sizes.particles,
         "density_grids": 4 * DENSITY_GRIDS * sizes.voxels + splat_bytes(sizes.voxels, threads),
-        "render_scratch": RENDERERS[job.params.renderer].memory(sizes.pixels, sizes.voxels),
+        "render_scratch": RENDERERS[job.params.renderer].memory(sizes.pixels, sizes.voxels, paths),
         "simulation": job.sim.nbytes,
     }
     for output in job.outputs:

@@ -14,6 +14,7 @@ import numpy as np
 from cumuliform.grid import GridSpec
 from cumuliform.render.camera import Camera
 from cumuliform.render.params import RenderParams
+from cumuliform.render.renderer import MS_BYTES_PER_PATH
 from cumuliform.render.sky_params import Lights
 
 __all__ = ["RENDERERS", "Lights", "Renderer"]
@@ -31,9 +32,11 @@ class Renderer:
     sums on up to one cell a pixel: its plane's second regressor added 22 bytes a pixel at 320 x 180, whose cells
     are 2 x 2 pixels, and filtering the second order apart from the rest 6 more)."""
     bytes_per_voxel: int
+    bytes_per_path: int
+    """Per path of the builtin path tracer (``renderer.MS_BYTES_PER_PATH``; 0 where the renderer traces none)."""
 
-    def memory(self, pixels: int, voxels: int) -> int:
-        return self.bytes_per_pixel * pixels + self.bytes_per_voxel * voxels
+    def memory(self, pixels: int, voxels: int, paths: int) -> int:
+        return self.bytes_per_pixel * pixels + self.bytes_per_voxel * voxels + self.bytes_per_path * paths
 
 
 def _builtin(density, grid, camera, lights, params, threads, seed) -> np.ndarray:
@@ -52,6 +55,7 @@ def _mitsuba(density, grid, camera, lights, params, threads, seed) -> np.ndarray
 
 
 RENDERERS: dict[str, Renderer] = {
-    "builtin": Renderer("builtin", _builtin, 220, 12),
-    "mitsuba": Renderer("mitsuba", _mitsuba, 220, 12),  # Mitsuba's own memory is its own; ours is the same scratch
+    "builtin": Renderer("builtin", _builtin, 220, 12, MS_BYTES_PER_PATH),
+    # Mitsuba's own memory is its own; ours is the same scratch, less the path tracer's
+    "mitsuba": Renderer("mitsuba", _mitsuba, 220, 12, 0),
 }

@@ -149,6 +149,10 @@ class RenderSettings:
     ms_delta_m: bool = True
     """``"path"``: walk the delta-M-scaled medium from the third scattering on (2-3x less variance, within 1 % on
     the validation views); False: the exact estimator (a reference)."""
+    ms_pool: bool = True
+    """``"path"``: the paths whose third vertices lie in one small cell of space share the light they find beyond
+    it (path-space filtering: 15 % less error over the nine accuracy views); False: each path keeps its own (a
+    reference)."""
     ms_filter: float = 1.5
     """``"path"``: standard deviation (cells) of the spatial weight of the filter that smooths the multiple
     scattering per unit opacity from the third order on; the second order's is ``MS_FILTER_SECOND`` of it (local
@@ -198,18 +202,15 @@ class RenderSettings:
         s(self, "g_forward", as_real("settings.g_forward", self.g_forward, -0.99, 0.99))
         s(self, "g_back", as_real("settings.g_back", self.g_back, -0.99, 0.99))
         s(self, "back_weight", as_real("settings.back_weight", self.back_weight, 0.0, 1.0))
-        if not isinstance(self.multiple_scattering, (bool, np.bool_)):
-            raise ValueError(f"settings.multiple_scattering must be a bool, got {self.multiple_scattering!r}")
-        s(self, "multiple_scattering", bool(self.multiple_scattering))
+        s(self, "multiple_scattering", _as_bool("multiple_scattering", self.multiple_scattering))
         if self.ms_model not in MS_MODELS:
             raise ValueError(f"settings.ms_model must be one of {MS_MODELS}, got {self.ms_model!r}")
         s(self, "ms_samples", as_int("settings.ms_samples", self.ms_samples, 1, 65536))
         s(self, "ms_pixels", as_int("settings.ms_pixels", self.ms_pixels, 1))
         s(self, "ms_paths", as_int("settings.ms_paths", self.ms_paths, 1))
         s(self, "ms_filter", as_real("settings.ms_filter", self.ms_filter, 0.0, 8.0))
-        if not isinstance(self.ms_delta_m, (bool, np.bool_)):
-            raise ValueError(f"settings.ms_delta_m must be a bool, got {self.ms_delta_m!r}")
-        s(self, "ms_delta_m", bool(self.ms_delta_m))
+        s(self, "ms_delta_m", _as_bool("ms_delta_m", self.ms_delta_m))
+        s(self, "ms_pool", _as_bool("ms_pool", self.ms_pool))
         s(self, "octaves", as_int("settings.octaves", self.octaves, 1, 16))
         s(self, "octave_scattering", as_real("settings.octave_scattering", self.octave_scattering, 1e-6, 1.0))
         s(self, "octave_extinction", as_real("settings.octave_extinction", self.octave_extinction, 1e-6, 1.0))
@@ -217,14 +218,10 @@ class RenderSettings:
         s(self, "ambient_attenuation", as_real("settings.ambient_attenuation", self.ambient_attenuation, 0.0, 1e3))
         s(self, "step_voxels", as_real("settings.step_voxels", self.step_voxels, 0.05, 4.0))
         s(self, "supersample", as_int("settings.supersample", self.supersample, 1, 8))
-        if not isinstance(self.antialias, (bool, np.bool_)):
-            raise ValueError(f"settings.antialias must be a bool, got {self.antialias!r}")
-        s(self, "antialias", bool(self.antialias))
+        s(self, "antialias", _as_bool("antialias", self.antialias))
         s(self, "antialias_budget", as_real("settings.antialias_budget", self.antialias_budget, 0.0, 8.0))
         s(self, "antialias_tolerance", as_real("settings.antialias_tolerance", self.antialias_tolerance, 0.0, 1.0))
-        if not isinstance(self.jitter, (bool, np.bool_)):
-            raise ValueError(f"settings.jitter must be a bool, got {self.jitter!r}")
-        s(self, "jitter", bool(self.jitter))
+        s(self, "jitter", _as_bool("jitter", self.jitter))
         try:
             s(self, "seed", as_seed(self.seed))
         except ValueError as err:
@@ -235,6 +232,12 @@ class RenderSettings:
 
     def replace(self, **changes: object) -> RenderSettings:
         return replace(self, **changes)
+
+
+def _as_bool(name: str, value: object) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"settings.{name} must be a bool, got {value!r}")
+    return bool(value)
 
 
 def grid_frame(grid: GridSpec, shape: tuple[int, ...] | None = None) -> tuple[np.ndarray, float]:
@@ -611,15 +614,15 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
                  march: np.ndarray, env: _Environment, below: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
-    of n x n pixels, smoothed per unit opacity by local planes against a guide and the opacity (``_local_linear``:
+    of n x n pixels (the paths' light per unit opacity, their tails pooled by ``_pool_third_vertex``), smoothed by
+    local planes against a guide and the opacity (``_local_linear``:
     the second order against the march's noise-free radiance per unit opacity, the rest against the weight
     window's importance at the paths' second vertices), then per pixel its opacity times the bilinear
     interpolation of the cells' radiance per unit opacity (so the light keeps the silhouette of the
     full-resolution march). Under the physical sky also the multiply scattered sky and ground light (height,
     width, 3), filtered with the rest; else None."""
     height, width = alpha.shape
-    block = max(1, math.ceil(math.sqrt(width * height / settings.ms_pixels)))
-    rows, cols = -(-height // block), -(-width // block)
+    block, rows, cols = _ms_cells(width, height, settings.ms_pixels)
     pad = np.zeros((rows * block, cols * block), dtype=np.float32)
     pad[:height, :width] = alpha
     cells = pad.reshape(rows, block, cols, block)
@@ -633,21 +636,33 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
     clear = kernels.brick_clearance(maj > 0.0)
     forward, right, true_up = camera.basis()
 
-    def trace(samples: np.ndarray, stream: int) -> np.ndarray:
-        sums = np.empty((rows, cols, 10))
+    def trace(samples: np.ndarray, stream: int, paths: np.ndarray) -> None:
+        first = np.concatenate([[0], np.cumsum(samples.ravel(), dtype=np.int64)])
         scatter.ms_kernel(d, k, maj, clear, scatter.MS_BRICK, origin, h, tau_p, perm, iperm, sp, sun_occ, sun_dir,
                           settings.albedo, settings.g_forward, settings.g_back, settings.back_weight, f, albedo_s,
                           g_forward_s, back_weight_s, camera.position.astype(np.float64), forward, right, true_up,
-                          math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples,
-                          settings.seed, stream, sun_weight, sums, env.physical, env.skyview, env.geo, below,
-                          has_ground, env.ground_far)
-        return sums
+                          math.tan(math.radians(camera.fov_deg) / 2.0), width, height, block, samples, first,
+                          scatter.FIRST_COLLISION_TRIES, settings.seed, stream, paths, env.physical, env.skyview,
+                          env.geo, below, has_ground, env.ground_far)
 
     pilot_n, adaptive_n = _ms_allocation(occupied, settings)
-    pilot = trace(pilot_n, 0)
-    extra_n = _adaptive_samples(pilot, pilot_n, adaptive_n, sun_weight)
-    total = pilot + trace(extra_n, 1) if extra_n.any() else pilot
-    n = np.maximum(pilot_n + extra_n, 1)[..., None]
+    pilot = np.empty((int(pilot_n.sum()), scatter.PATH_FIELDS), dtype=np.float32)
+    trace(pilot_n, 0, pilot)
+    cell_of = np.arange(rows * cols)
+    pilot_cell = np.repeat(cell_of, pilot_n.ravel())
+    pilot_sums = _cell_sums(pilot, pilot_cell, (rows, cols), sun_weight)
+    extra_n = _adaptive_samples(pilot_sums, pilot_n, adaptive_n, sun_weight)
+    # one array for both passes' records (MS_BYTES_PER_PATH): the pilot's copied in, the second pass's traced in
+    paths = np.empty((pilot.shape[0] + int(extra_n.sum()), scatter.PATH_FIELDS), dtype=np.float32)
+    paths[:pilot.shape[0]] = pilot
+    del pilot
+    trace(extra_n, 1, paths[pilot_n.sum():])
+    if settings.ms_pool:
+        _pool_third_vertex(paths, origin, h)
+    total = _cell_sums(paths, np.concatenate([pilot_cell, np.repeat(cell_of, extra_n.ravel())]), (rows, cols),
+                       sun_weight)
+    # the paths that collided estimate the light per unit opacity
+    n = np.maximum(total[..., 10], 1.0)[..., None]
     ms = (total[..., 0] / n[..., 0]).astype(np.float32)
     sky = (total[..., 1:4] / n).astype(np.float32)
     channels = [ms] + ([sky[..., c] for c in range(3)] if env.physical else [])
@@ -668,12 +683,11 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         # the second order and the rest apart, each with its value per unit opacity and the variance of its
         # estimate (pooled over 3 x 3 cells)
         count = n[..., 0].astype(np.float64)
-        safe = np.maximum(cell_alpha, 1e-6)
         occupied_cells = np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
 
         def moments(mean: np.ndarray, squares: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             var = np.maximum(squares / count - mean**2, 0.0)
-            return mean / safe, _box3(var / count) / occupied_cells / safe**2
+            return mean, _box3(var / count) / occupied_cells
 
         mean = _path_moments(total, count, sun_weight)[0]
         second_mean = sun_weight * total[..., 5] / count
@@ -687,7 +701,7 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
                              guide_range=MS_FILTER_REST_RANGE, ridge=MS_FILTER_REST_RIDGE, ranged=importance)
         per_alpha = [second_filtered[0] + rest[0]] + rest[1:]
     else:
-        per_alpha = [np.divide(c, cell_alpha, out=np.zeros_like(c), where=cell_alpha > 1e-6) for c in channels]
+        per_alpha = channels
     if block == 1:
         images = [alpha * c for c in per_alpha]
     else:
@@ -695,6 +709,103 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         u = (np.arange(width) + 0.5) / block - 0.5
         images = [alpha * _bilinear_rows_cols(c, v, u) for c in per_alpha]
     return images[0], (np.stack(images[1:], axis=-1) if env.physical else None)
+
+
+MS_BYTES_PER_PATH = 130
+"""Memory the path tracer holds per path at its peak: the records of both passes (64 bytes each), the pilot's
+copy and the sums' and the pooling's temporaries (measured with tracemalloc: 129 bytes a path on fig6 at
+320 x 180, 100,000 against 400,000 paths)."""
+
+
+def _ms_cells(width: int, height: int, ms_pixels: int) -> tuple[int, int, int]:
+    """(n, rows, cols): the path tracer's cells of n x n pixels, n the smallest with at most ``ms_pixels``."""
+    block = max(1, math.ceil(math.sqrt(width * height / ms_pixels)))
+    return block, -(-height // block), -(-width // block)
+
+
+def ms_path_budget(width: int, height: int, settings: RenderSettings) -> int:
+    """The most paths ``"path"`` multiple scattering traces for a width x height image (every cell with cloud;
+    the adaptive pass rounds up by at most a path a cell)."""
+    if not settings.multiple_scattering or settings.ms_model != "path":
+        return 0
+    _, rows, cols = _ms_cells(width, height, settings.ms_pixels)
+    cells = rows * cols
+    return cells * (max(1, min(settings.ms_samples, settings.ms_paths // cells)) + 1)
+
+
+POOL_PATHS = 12.0
+"""Paths per pooling cell on average (``_pool_third_vertex``): the cells are one voxel, or larger where the paths'
+third vertices are sparser than this. On the nine accuracy views at 200,000 paths (about 7 a voxel): cells of 1,
+1.26 and 1.6 voxels, 9.38 / 9.28 / 9.28 %; at 400,000 (14 a voxel) cells of 0.5, 0.75, 1, 1.5 and 2 voxels,
+7.62 / 7.41 / 7.35 / 7.42 / 8.72 % (four seeds; without pooling 11.03 % and 8.66 %)."""
+
+
+def _pool_third_vertex(paths: np.ndarray, origin: np.ndarray, h: float) -> None:
+    """Share the tails of ``paths`` (``scatter.ms_kernel``'s records, changed in place) among the paths whose
+    third vertices lie in the same cube of space (path-space filtering, Keller et al. 2016): each path gets its
+    cube's tails in proportion to its weight leaving the vertex times the importance there (the diffuse light a
+    walk from there can still find), in place of its own. A ratio of sums, so that each cube's light is kept: the
+    mean of each path's tail over its weight (a mean of ratios) made the side views 3-5 % too bright, where the
+    weights and the tails of one cube are correlated through the directions the paths arrive from. Why the third
+    vertex: beyond it the light is diffuse and the same for every path through a point, while the first three
+    vertices make the sharp rims and shadows, and stay each path's own (pooling at the second vertex, tails from
+    the third scattering on, measured 7.8 % against 7.35 %; pooling the third vertex's own sun estimate too,
+    7.8-8.5 %)."""
+    S = scatter
+    has = np.flatnonzero(paths[:, S.PATH_WEIGHT3] > 0.0)
+    if has.size == 0:
+        return
+    at = (paths[has, S.PATH_X3:S.PATH_X3 + 3].astype(np.float64) - origin) / h
+
+    def cubes(edge: float) -> tuple[np.ndarray, int]:
+        ijk = np.floor(at / edge).astype(np.int64)
+        ijk -= ijk.min(axis=0)
+        span = ijk.max(axis=0) + 1
+        keys = (ijk[:, 2] * span[1] + ijk[:, 1]) * span[0] + ijk[:, 0]
+        unique, index = np.unique(keys, return_inverse=True)
+        return index, unique.size
+
+    index, count = cubes(1.0)
+    edge = max(1.0, (POOL_PATHS * count / has.size) ** (1.0 / 3.0))
+    if edge > 1.0:
+        index, count = cubes(edge)
+    share = paths[has, S.PATH_WEIGHT3].astype(np.float64) * paths[has, S.PATH_IMPORTANCE3]
+    total_share = np.bincount(index, share, minlength=count)
+    for field, tail in ((S.PATH_SUN, S.PATH_TAIL_SUN), *((S.PATH_SKY + c, S.PATH_TAIL_SKY + c) for c in range(3))):
+        own = paths[has, tail].astype(np.float64)
+        pooled = share * (np.bincount(index, own, minlength=count) / total_share)[index]
+        paths[has, field] += (pooled - own).astype(np.float32)
+
+
+def _cell_sums(paths: np.ndarray, cell: np.ndarray, shape: tuple[int, int], sun_weight: float) -> np.ndarray:
+    """float64 (*shape, 11) over each cell's paths (``cell``: each record's flat cell index):
+    0 the multiply scattered sun radiance per unit irradiance, 1-3 the sky and ground light r, g, b, 4 the
+    squares of v = ``sun_weight`` x sun + the sky's mean (what the adaptive pass allocates by), 5 the sun's
+    second order alone (s), 6 the squares of ``sun_weight`` x s, 7 the squares of v - ``sun_weight`` x s (the
+    orders from the third on and the sky), 8 the weight window's importance at the second vertex, 9 the number
+    of paths that had one, 10 the number of paths whose camera ray collided."""
+    S = scatter
+    cells = shape[0] * shape[1]
+    out = np.empty((cells, 11))
+
+    def add(channel: int, values: np.ndarray) -> None:
+        out[:, channel] = np.bincount(cell, values, minlength=cells)
+
+    for channel, field in enumerate((S.PATH_SUN, S.PATH_SKY, S.PATH_SKY + 1, S.PATH_SKY + 2)):
+        add(channel, paths[:, field])
+    v = sun_weight * paths[:, S.PATH_SUN].astype(np.float64) + paths[:, S.PATH_SKY:S.PATH_SKY + 3].mean(
+        axis=1, dtype=np.float64)
+    add(4, v * v)
+    add(5, paths[:, S.PATH_SECOND])
+    v -= sun_weight * paths[:, S.PATH_SECOND]
+    add(7, v * v)
+    v[:] = sun_weight * paths[:, S.PATH_SECOND]
+    add(6, v * v)
+    had = paths[:, S.PATH_IMPORTANCE] >= 0.0
+    add(8, np.where(had, paths[:, S.PATH_IMPORTANCE], 0.0))
+    add(9, had)
+    add(10, paths[:, S.PATH_HIT])
+    return out.reshape(*shape, 11)
 
 
 ADAPTIVE_PILOT = 0.25
@@ -732,7 +843,7 @@ def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_w
 
 
 def _path_moments(sums: np.ndarray, count: np.ndarray, sun_weight: float) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, variance) per path of each cell's ``sun_weight`` x sun + sky mean, from ``scatter.ms_kernel``'s
+    """(mean, variance) per path of each cell's ``sun_weight`` x sun + sky mean, from ``_cell_sums``'s
     sums over ``count`` paths."""
     mean = (sun_weight * sums[..., 0] + sums[..., 1:4].sum(axis=2) / 3.0) / count
     return mean, np.maximum(sums[..., 4] / count - mean**2, 0.0)
@@ -749,7 +860,7 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
                   value: np.ndarray, noise: np.ndarray, kappa: float = MS_FILTER_KAPPA,
                   guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE,
                   ranged: np.ndarray | None = None) -> list[np.ndarray]:
-    """Each channel's multiple scattering per unit opacity, smoothed: per cell, the weighted least-squares plane
+    """Each channel (multiple scattering per unit opacity), smoothed: per cell, the weighted least-squares plane
     of its window's values per unit opacity against the guide (a log: of the march's radiance per unit opacity
     for the second order, of the weight window's importance for the rest) and the opacity, read at the cell's own
     guide and opacity and kept within the values it combined (no extrapolation past them: at a silhouette the
@@ -770,7 +881,7 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     a = np.asarray(alpha, dtype=np.float64)
     x = np.asarray(guide, dtype=np.float64)
     z = x if ranged is None else np.asarray(ranged, dtype=np.float64)
-    ys = [np.divide(c, a, out=np.zeros((rows, cols)), where=a > 1e-6) for c in channels]
+    ys = [np.asarray(c, dtype=np.float64) for c in channels]
     pa, px, pz, pv, pn = (np.pad(q, r) for q in (a, x, z, np.asarray(value, dtype=np.float64),
                                                  np.asarray(noise, dtype=np.float64)))
     pys = [np.pad(y, r) for y in ys]

@@ -5,7 +5,9 @@ image of at most ``ms_pixels`` pixels; docs/rendering.md section 4 has the measu
 
 Estimator, per camera path (backward from the camera, sun only):
 
-* vertex 0: the first collision along the camera ray (delta tracking in the true medium). Its sun term is single
+* vertex 0: the first collision along the camera ray (delta tracking in the true medium; a ray that crosses the
+  cloud without one is drawn again through another point of its cell, up to ``FIRST_COLLISION_TRIES`` times,
+  so that the paths estimate the light per unit opacity, and a thin rim's paths are not mostly empty). Its sun term is single
   scattering, which the march computes exactly, so it adds nothing here. The direction out of it is drawn from
   the phase function around the view with probability ``VIEW_LOBE_SHARE``, else around the sun (one-sample MIS:
   the second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more second-order estimates are
@@ -23,12 +25,19 @@ Estimator, per camera path (backward from the camera, sun only):
   A weight window keeps the path weight times the light still to be found near ``1 / WINDOW``: Russian roulette
   below it, splitting above it (the copies wait on a small stack).
 
+Each path's record (``PATH_FIELDS``) also keeps its third vertex: where it is, the path's weight leaving it, the
+importance there, and the light the walk found beyond it (the tail). The renderer pools the tails of the paths
+whose third vertices share a small cell of space (``renderer._pool_third_vertex``: path-space filtering, Keller
+et al. 2016): the diffuse light beyond the third vertex is the same for every path passing through a point, so
+paths from many pixels estimate it together, and each pixel's first three vertices stay its own.
+
 Free flights are delta tracking against per-brick majorants (``brick_majorant``), crossing empty bricks in jumps
 (``kernels.brick_clearance``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
 of every pass has its own random stream, seeded from (seed, pass, cell): the image does not depend on the thread
-count. The kernel returns sums and sums of squares per cell, so that the renderer can spend a second pass where
-the first one's paths disagree, and with them the second order alone and the weight window's importance at the
-second vertex, so that it can filter the second order apart from the diffuse rest and guide the rest's filter.
+count. The kernel returns one record per path; the renderer sums them per cell (with their squares, so that it
+can spend a second pass where the first one's paths disagree), with the second order alone and the weight
+window's importance at the second vertex, so that it can filter the second order apart from the diffuse rest and
+guide the rest's filter.
 
 Under the physical sky (``physical``) a path that leaves the grid after any vertex also brings the light it
 finds there (RGB): the sky view's radiance in its direction, or the lit ground's (``below``, the radiance under
@@ -50,7 +59,7 @@ from cumuliform.render.jit import njit_inlined
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit,
                                        spread_stride, sun_depth_at)
 
-__all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK"]
+__all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK", "PATH_FIELDS"]
 
 MS_BRICK = 2
 """Edge (voxels) of the bricks whose majorants bound delta tracking. In thick clouds a brick that spans both the
@@ -90,6 +99,25 @@ MAX_SPLIT = 8
 
 STACK = 64
 """Copies waiting per path at most."""
+
+FIRST_COLLISION_TRIES = 4
+"""Rays drawn per path until one collides in the cloud (a ray through a thin rim mostly crosses it): the paths
+then estimate the light per unit opacity, which the renderer multiplies by the march's opacity. Over the nine
+accuracy views (four seeds, with the third vertex's pooling) 4 tries took the error from 7.35 to 7.15 % (fig6
+toward the sun 14.29 -> 13.63 %), 16 no further (docs/rendering.md section 4.1)."""
+
+# the fields of a path's record (``ms_kernel``'s ``paths``)
+PATH_SUN = 0  # multiply scattered sun radiance per unit irradiance
+PATH_SECOND = 1  # its second order alone
+PATH_SKY = 2  # multiply scattered sky and ground light r, g, b (2, 3, 4)
+PATH_IMPORTANCE = 5  # the weight window's importance at the second vertex, -1 if the path has none
+PATH_TAIL_SUN = 6  # the part of PATH_SUN found beyond the third vertex
+PATH_TAIL_SKY = 7  # the part of PATH_SKY found beyond the third vertex (7, 8, 9)
+PATH_WEIGHT3 = 10  # the path weight leaving its third vertex, 0 if it has none
+PATH_X3 = 11  # the third vertex's position x, y, z (11, 12, 13)
+PATH_IMPORTANCE3 = 14  # the weight window's importance at the third vertex
+PATH_HIT = 15  # 1 if the camera ray collided (within FIRST_COLLISION_TRIES rays)
+PATH_FIELDS = 16
 
 
 def delta_m(albedo: float, g_forward: float, g_back: float, back_weight: float) -> tuple[float, float, float, float]:
@@ -289,11 +317,10 @@ def _importance(f, ts):
 @njit_inlined
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
              sp, sun_occ, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s,
-             physical, skyview, geo, below, has_ground, ground_far, stack):
-    """(multiply scattered sun radiance per unit irradiance, its second order alone, the weight window's
-    importance at the second vertex (-1 if the path has none), multiply scattered sky radiance r, g, b, state)
-    along one camera ray (see the module docstring; the sky's only when ``physical``). ``stack`` (rows >= 1,
-    8) holds the split copies waiting to be walked."""
+             physical, skyview, geo, below, has_ground, ground_far, stack, rec):
+    """The state after one camera ray's path, whose record (``PATH_FIELDS``: the multiply scattered sun radiance
+    per unit irradiance, its second order, the sky's r, g, b when ``physical``, ...) it writes into ``rec`` (see
+    the module docstring). ``stack`` (rows >= 1, 8) holds the split copies waiting to be walked."""
     sx = sun_dir[0]
     sy = sun_dir[1]
     sz = sun_dir[2]
@@ -304,6 +331,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
     sky_r = 0.0
     sky_g = 0.0
     sky_b = 0.0
+    for j in range(PATH_FIELDS):
+        rec[j] = 0.0
     weight = 1.0
     depth = 0
     waiting = 0
@@ -327,6 +356,10 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                 sky_r += weight * er
                 sky_g += weight * eg
                 sky_b += weight * eb
+                if depth >= 3:  # beyond the third vertex
+                    rec[PATH_TAIL_SKY] += weight * er
+                    rec[PATH_TAIL_SKY + 1] += weight * eg
+                    rec[PATH_TAIL_SKY + 2] += weight * eb
             weight = 0.0
             continue
         ox += t * dx
@@ -334,6 +367,7 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
         oz += t * dz
         c = sx * dx + sy * dy + sz * dz
         if depth == 0:
+            rec[PATH_HIT] = 1.0
             weight *= albedo
             # the second order, estimated SECOND_ORDER_SPLITS more times from this vertex: its variance (the
             # phase function's forward peak, where the next vertex falls) dominates views toward the sun
@@ -364,7 +398,16 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                 second += e
         else:
             weight *= albedo_s
-            radiance += weight * sun * _phase(c, g_forward_s, g_back, back_weight_s)
+            e = weight * sun * _phase(c, g_forward_s, g_back, back_weight_s)
+            radiance += e
+            if depth >= 3:
+                rec[PATH_TAIL_SUN] += e
+            elif depth == 2:
+                rec[PATH_WEIGHT3] = weight
+                rec[PATH_X3] = ox
+                rec[PATH_X3 + 1] = oy
+                rec[PATH_X3 + 2] = oz
+                rec[PATH_IMPORTANCE3] = _importance(f, ts)
             # weight window: the path weight times the light a walk from here can still find, ~ the diffuse light
             # at the sun's optical depth ts, 1 / (1 + f ts / 2); roulette below 1/WINDOW, split above 2/WINDOW
             q = WINDOW * weight * _importance(f, ts)
@@ -393,22 +436,24 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
         else:
             dx, dy, dz, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
         depth += 1
-    return radiance, second, importance, sky_r, sky_g, sky_b, state
+    rec[PATH_SUN] = radiance
+    rec[PATH_SECOND] = second
+    rec[PATH_SKY] = sky_r
+    rec[PATH_SKY + 1] = sky_g
+    rec[PATH_SKY + 2] = sky_b
+    rec[PATH_IMPORTANCE] = importance
+    return state
 
 
 @njit(cache=True, fastmath=True, parallel=True)
 def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, sp, sun_occ, sun_dir, albedo,
               g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s, cam_pos, forward, right,
-              true_up, tan_half, width, height, block, samples, seed, stream, sun_weight, out, physical, skyview, geo,
-              below, has_ground, ground_far):
-    """Sums over ``samples[r, q]`` paths per cell through uniformly random points of its block of ``block`` x
-    ``block`` image pixels (clipped at the image's edge), float64 ``out`` (rows, cols, 10): 0 the multiply
-    scattered sun radiance per unit irradiance, 1-3 the multiply scattered sky and ground light r, g, b
-    (``physical`` only, else 0), 4 the squares of v = ``sun_weight`` x sun + the sky's mean (what the adaptive
-    pass allocates by), 5 the sun's second order alone (s), 6 the squares of ``sun_weight`` x s, 7 the squares of
-    v - ``sun_weight`` x s (the orders from the third on and the sky), 8 the weight window's importance at the
-    second vertex, 9 the number of paths that had one. Each cell of each ``stream`` (pass) draws its own random
-    numbers."""
+              true_up, tan_half, width, height, block, samples, first, tries, seed, stream, paths, physical, skyview,
+              geo, below, has_ground, ground_far):
+    """``samples[r, q]`` paths per cell through uniformly random points of its block of ``block`` x ``block``
+    image pixels (clipped at the image's edge), the k-th one's record (``PATH_FIELDS``) in row ``first[r * cols +
+    q] + k`` of ``paths``; a camera ray that does not collide is drawn again, ``tries`` rays at most
+    (``FIRST_COLLISION_TRIES``). Each cell of each ``stream`` (pass) draws its own random numbers."""
     nz, ny, nx = density.shape
     lo = np.array([origin[0], origin[1], origin[2]])
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
@@ -419,36 +464,27 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
         r = (t * stride) % rows  # each thread's share spread over the image (``kernels.spread_stride``)
         stack = np.empty((STACK, 8))
         for q in range(cols):
-            for c in range(10):
-                out[r, q, c] = 0.0
             y0 = r * block
             x0 = q * block
             bh = min(block, height - y0)
             bw = min(block, width - x0)
             state = _seed(seed, 2 * r + stream, q)
-            for _ in range(samples[r, q]):
-                state, u1 = _uniform(state)
-                state, u2 = _uniform(state)
-                yv = (1.0 - 2.0 * (y0 + u1 * bh) / height) * tan_half
-                xv = (2.0 * (x0 + u2 * bw) / width - 1.0) * tan_half * aspect
-                dx = forward[0] + xv * right[0] + yv * true_up[0]
-                dy = forward[1] + xv * right[1] + yv * true_up[1]
-                dz = forward[2] + xv * right[2] + yv * true_up[2]
-                n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-                radiance, second, importance, er, eg, eb, state = _ms_path(
-                    cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density, scale, maj, clear,
-                    brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ, sun_dir, albedo, g_forward, g_back,
-                    back_weight, f, albedo_s, g_forward_s, back_weight_s, physical, skyview, geo, below, has_ground,
-                    ground_far, stack)
-                v = sun_weight * radiance + (er + eg + eb) / 3.0
-                out[r, q, 0] += radiance
-                out[r, q, 1] += er
-                out[r, q, 2] += eg
-                out[r, q, 3] += eb
-                out[r, q, 4] += v * v
-                out[r, q, 5] += second
-                out[r, q, 6] += (sun_weight * second) ** 2
-                out[r, q, 7] += (v - sun_weight * second) ** 2
-                if importance >= 0.0:
-                    out[r, q, 8] += importance
-                    out[r, q, 9] += 1.0
+            for k in range(samples[r, q]):
+                rec = paths[first[r * cols + q] + k]
+                # a while loop, not a for loop with a break: Numba 0.68 miscompiled a draft with the latter (the
+                # sums of the paths that collided on their first try came out wrong)
+                attempt = 0
+                while attempt < tries and (attempt == 0 or rec[PATH_HIT] == 0.0):
+                    attempt += 1
+                    state, u1 = _uniform(state)
+                    state, u2 = _uniform(state)
+                    yv = (1.0 - 2.0 * (y0 + u1 * bh) / height) * tan_half
+                    xv = (2.0 * (x0 + u2 * bw) / width - 1.0) * tan_half * aspect
+                    dx = forward[0] + xv * right[0] + yv * true_up[0]
+                    dy = forward[1] + xv * right[1] + yv * true_up[1]
+                    dz = forward[2] + xv * right[2] + yv * true_up[2]
+                    n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+                    state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density,
+                                     scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ,
+                                     sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s,
+                                     back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, rec)
