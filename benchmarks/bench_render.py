@@ -20,6 +20,8 @@ view, size, spp and depth: each is computed once (minutes per half here).
     python benchmarks/bench_render.py --cache /work/scratch/light/refs          # everything
     python benchmarks/bench_render.py --only timing                              # fig5 timing only
     python benchmarks/bench_render.py --only decomposition --cache DIR           # error = noise + bias, per view
+    python benchmarks/bench_render.py --only accuracy --reference-spp validation=128,primitive=32,fig6=0 \
+        --seeds 4 --no-equal-error --cache DIR    # fig6 against the exact path tracer only; four seeds' mean
 """
 
 from __future__ import annotations
@@ -157,6 +159,10 @@ def cloud_mask(density: np.ndarray, grid: GridSpec, camera: Camera, threshold: f
 
 
 def accuracy(args, variant: str) -> list[dict]:
+    """Per view, the default shading and the octaves against Mitsuba's two halves (none where the scene's
+    ``--reference-spp`` is 0: its Mitsuba renders cost an hour and are too noisy to measure per pixel) and against
+    the exact path tracer's; the default also over ``--seeds`` seeds (the mean of their errors: one seed's figure
+    moves by about half a point)."""
     from cumuliform.render.mitsuba_reference import render_mitsuba
     from cumuliform.testing import cloud_error
 
@@ -167,29 +173,40 @@ def accuracy(args, variant: str) -> list[dict]:
             continue
         spp = args.reference_spp.get(scene, 64)
         for view, (camera, sun) in views(density, grid).items():
-            if args.cached_only and not all(
+            if spp and args.cached_only and not all(
                     (Path(args.cache) / f"{scene}_{view}_{camera.width}x{camera.height}_spp{spp}_d{MAX_DEPTH}_s{s}.npy")
                     .exists() for s in (1, 2)):
                 continue
-            halves = reference_halves(Path(args.cache), scene, view, density, grid, camera, sun, spp, variant)
+            exact = exact_halves(Path(args.cache), scene, view, density, grid, camera, sun)
+            halves = reference_halves(Path(args.cache), scene, view, density, grid, camera, sun, spp, variant) \
+                if spp else None
             mask = cloud_mask(density, grid, camera)
             row = {"scene": scene, "view": view, "size": [camera.width, camera.height],
                    "reference_spp": 2 * spp, "cloud_pixels": int(mask.sum())}
-            exact = exact_halves(Path(args.cache), scene, view, density, grid, camera, sun)
             images = {}
             for label, settings in (("path", RenderSettings()), ("octaves", RenderSettings(ms_model="octaves"))):
                 render(density, grid, camera.with_size(8, 8), sun, None, None, settings=settings)
                 seconds, image = best_of(args.repeat, lambda: render(density, grid, camera, sun, None, None,
                                                                      settings=settings))
                 images[label] = image
-                error = cloud_error(image, halves, mask)
-                row[label] = {"seconds": round(seconds, 3)} | {k: round(v, 4) for k, v in error.items()}
+                row[label] = {"seconds": round(seconds, 3)}
+                if halves is not None:
+                    row[label] |= {k: round(v, 4) for k, v in cloud_error(image, halves, mask).items()}
                 row[label]["against_exact"] = {k: round(v, 4) for k, v in cloud_error(image, exact, mask).items()
                                                if k in ("mean_ratio", "corrected", "noise")}
+            if args.seeds > 1:
+                errors = [cloud_error(images["path"] if seed == 0 else render(
+                    density, grid, camera, sun, None, None, settings=RenderSettings(seed=seed)), exact, mask)
+                    for seed in range(args.seeds)]
+                row["path"]["against_exact_seeds"] = {
+                    "seeds": args.seeds, **{k: round(float(np.mean([e[k] for e in errors])), 4)
+                                            for k in ("mean_ratio", "corrected")}}
             if args.pictures:
-                side_by_side(Path(args.pictures) / f"ms_vs_mitsuba_{scene}_{view}.png", view, halves,
-                             f"Mitsuba 2x{spp}", images["path"], images["octaves"])
-            if args.equal_error:
+                side_by_side(Path(args.pictures) / f"ms_vs_mitsuba_{scene}_{view}.png", view,
+                             halves if halves is not None else exact,
+                             f"Mitsuba 2x{spp}" if halves is not None else "exact path tracer 2x1024",
+                             images["path"], images["octaves"])
+            if args.equal_error and halves is not None:
                 row["mitsuba"] = equal_error(density, grid, camera, sun, halves, mask, spp, variant,
                                              row["path"], render_mitsuba)
             rows.append(row)
@@ -411,7 +428,10 @@ def main() -> int:
     parser.add_argument("--pictures", default="", help="folder for side-by-side pictures of every view")
     parser.add_argument("--scenes", default="", help="comma-separated subset of validation,primitive,fig6")
     parser.add_argument("--reference-spp", default="validation=128,primitive=64,fig6=32",
-                        help="samples per half per scene, e.g. validation=128,primitive=64,fig6=32")
+                        help="Mitsuba's samples per half per scene, e.g. validation=128,primitive=64,fig6=32 (0: "
+                             "against the exact path tracer only)")
+    parser.add_argument("--seeds", type=int, default=1, help="accuracy: the default's error also averaged over "
+                                                              "this many seeds, against the exact path tracer")
     args = parser.parse_args()
     args.reference_spp = {k: int(v) for k, v in (item.split("=") for item in args.reference_spp.split(","))}
     args.scenes = [name for name in args.scenes.split(",") if name]
@@ -428,12 +448,13 @@ def main() -> int:
         variant = choose_variant()
         rows = accuracy(args, variant)
         result["accuracy"] = rows
-        paths = [r["path"] for r in rows]
+        # Mitsuba where the view has its reference, else the exact path tracer
+        paths = [r["path"] if "corrected" in r["path"] else r["path"]["against_exact"] for r in rows]
         result["goals"] = {
             "mean_within_5_percent": all(abs(p["mean_ratio"] - 1) <= 0.05 for p in paths),
             "rmse_at_most_10_percent": all(p["corrected"] <= 0.10 for p in paths),
         }
-        if args.equal_error:
+        if args.equal_error and all("mitsuba" in r for r in rows):
             result["goals"]["at_least_20x_faster_than_mitsuba"] = all(r["mitsuba"]["speedup"] >= 20 for r in rows)
     if "fig5_1280x720" in result:
         result.setdefault("goals", {})["splat_plus_render_under_2_s"] = \
