@@ -131,12 +131,13 @@ def reference_halves(cache: Path, scene: str, view: str, density: np.ndarray, gr
 
 def exact_halves(cache: Path, scene: str, view: str, density: np.ndarray, grid: GridSpec, camera: Camera,
                  sun: Sun) -> tuple[np.ndarray, np.ndarray]:
-    """cumuliform's own exact path tracer (no delta-M, 1,024 unfiltered paths per pixel, a 4 x 4 march), two
-    halves (seeds 1, 2): a second reference, tens of seconds a half where Mitsuba needs minutes to an hour."""
+    """cumuliform's own exact path tracer (no delta-M, 1,024 unfiltered and unpooled paths per pixel, a 4 x 4
+    march), two halves (seeds 1, 2): a second reference, tens of seconds a half where Mitsuba needs minutes to an
+    hour. Unbiased: the pooling of the paths' tails (``ms_pool``) would share its bias with the default image."""
     return _cached_halves(cache / f"{scene}_{view}_{camera.width}x{camera.height}_exact1024", lambda seed: render(
         density, grid, camera, sun, None, None, settings=RenderSettings(
-            ms_delta_m=False, ms_samples=1024, ms_paths=10**9, ms_filter=0.0, antialias=False, supersample=4,
-            seed=seed)))
+            ms_delta_m=False, ms_pool=False, ms_samples=1024, ms_paths=10**9, ms_filter=0.0, antialias=False,
+            supersample=4, seed=seed)))
 
 
 def _cached_halves(stem: Path, half: Callable[[int], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
