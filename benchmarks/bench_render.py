@@ -451,9 +451,13 @@ def main() -> int:
         result["accuracy"] = rows
         # Mitsuba where the view has its reference, else the exact path tracer
         paths = [r["path"] if "corrected" in r["path"] else r["path"]["against_exact"] for r in rows]
+        # and against the exact path tracer (four seeds' mean where measured): where Mitsuba's halves are noisier
+        # than our error (fig6 toward the sun and from below) they pass anything
+        exact = [r["path"].get("against_exact_seeds", r["path"]["against_exact"]) for r in rows]
         result["goals"] = {
             "mean_within_5_percent": all(abs(p["mean_ratio"] - 1) <= 0.05 for p in paths),
             "rmse_at_most_10_percent": all(p["corrected"] <= 0.10 for p in paths),
+            "rmse_at_most_10_percent_against_exact": all(p["corrected"] <= 0.10 for p in exact),
         }
         if args.equal_error and all("mitsuba" in r for r in rows):
             result["goals"]["at_least_20x_faster_than_mitsuba"] = all(r["mitsuba"]["speedup"] >= 20 for r in rows)
