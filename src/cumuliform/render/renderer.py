@@ -646,17 +646,18 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
                           env.geo, below, has_ground, env.ground_far)
 
     pilot_n, adaptive_n = _ms_allocation(occupied, settings)
-    pilot = np.empty((int(pilot_n.sum()), scatter.PATH_FIELDS), dtype=np.float32)
+    n_pilot = int(pilot_n.sum())
+    pilot = np.empty((n_pilot, scatter.PATH_FIELDS), dtype=np.float32)
     trace(pilot_n, 0, pilot)
     cell_of = np.arange(rows * cols)
     pilot_cell = np.repeat(cell_of, pilot_n.ravel())
     pilot_sums = _cell_sums(pilot, pilot_cell, (rows, cols), sun_weight)
     extra_n = _adaptive_samples(pilot_sums, pilot_n, adaptive_n, sun_weight)
     # one array for both passes' records (MS_BYTES_PER_PATH): the pilot's copied in, the second pass's traced in
-    paths = np.empty((pilot.shape[0] + int(extra_n.sum()), scatter.PATH_FIELDS), dtype=np.float32)
-    paths[:pilot.shape[0]] = pilot
+    paths = np.empty((n_pilot + int(extra_n.sum()), scatter.PATH_FIELDS), dtype=np.float32)
+    paths[:n_pilot] = pilot
     del pilot
-    trace(extra_n, 1, paths[pilot_n.sum():])
+    trace(extra_n, 1, paths[n_pilot:])
     if settings.ms_pool:
         _pool_third_vertex(paths, origin, h)
     total = _cell_sums(paths, np.concatenate([pilot_cell, np.repeat(cell_of, extra_n.ravel())]), (rows, cols),
@@ -730,7 +731,7 @@ def ms_path_budget(width: int, height: int, settings: RenderSettings) -> int:
         return 0
     _, rows, cols = _ms_cells(width, height, settings.ms_pixels)
     cells = rows * cols
-    return cells * (max(1, min(settings.ms_samples, settings.ms_paths // cells)) + 1)
+    return cells * (_paths_per_cell(cells, settings) + 1)
 
 
 POOL_PATHS = 12.0
@@ -797,10 +798,10 @@ def _cell_sums(paths: np.ndarray, cell: np.ndarray, shape: tuple[int, int], sun_
         axis=1, dtype=np.float64)
     add(4, v * v)
     add(5, paths[:, S.PATH_SECOND])
-    v -= sun_weight * paths[:, S.PATH_SECOND]
+    second = sun_weight * paths[:, S.PATH_SECOND]
+    v -= second
     add(7, v * v)
-    v[:] = sun_weight * paths[:, S.PATH_SECOND]
-    add(6, v * v)
+    add(6, second.astype(np.float64) ** 2)
     had = paths[:, S.PATH_IMPORTANCE] >= 0.0
     add(8, np.where(had, paths[:, S.PATH_IMPORTANCE], 0.0))
     add(9, had)
@@ -817,9 +818,14 @@ def _ms_allocation(occupied: np.ndarray, settings: RenderSettings) -> tuple[np.n
     """(pilot paths per cell (int32), paths left for the adaptive pass): ``ms_samples`` per occupied cell on
     average, ``ms_paths`` in all at most."""
     cells = int(occupied.sum())
-    mean = max(1, min(settings.ms_samples, settings.ms_paths // max(1, cells)))
+    mean = _paths_per_cell(cells, settings)
     pilot = max(1, int(round(ADAPTIVE_PILOT * mean)))
     return (occupied.astype(np.int32) * pilot), (mean - pilot) * cells
+
+
+def _paths_per_cell(cells: int, settings: RenderSettings) -> int:
+    """Paths per cell with cloud on average: ``ms_samples``, fewer where ``ms_paths`` would run out."""
+    return max(1, min(settings.ms_samples, settings.ms_paths // max(1, cells)))
 
 
 def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_weight: float) -> np.ndarray:
