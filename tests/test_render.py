@@ -839,9 +839,12 @@ def test_delta_m_walk_keeps_the_shadowed_body_of_a_dense_cloud_dark():
 
 def test_mis_directions_estimate_the_second_order_phase_product():
     """The first vertex's directions, drawn from the phase function around the view or around the sun (one-sample
-    MIS): the mean of weight x phase(sun . e) equals the integral of phase(d . e) phase(s . e) over the sphere
-    (quadrature), with every weight at most 1 / VIEW_LOBE_SHARE."""
-    from cumuliform.render.scatter import VIEW_LOBE_SHARE, _mis_direction, _phase, _seed
+    MIS) with the kernel's quasi-random sequence: the mean of weight x phase(sun . e) equals the integral of
+    phase(d . e) phase(s . e) over the sphere (quadrature) for pseudo-random uniforms and for the sequence, every
+    weight at most 1 / VIEW_LOBE_SHARE; the sequence's estimates (randomly shifted) spread at least 1.5 times less
+    than pseudo-random ones of the same length, which is what it is there for."""
+    from cumuliform.render.scatter import SEQUENCE_DIMS, SEQUENCE_STEPS, VIEW_LOBE_SHARE, _mis_direction, _phase, \
+        _seed, _uniform
 
     gf, gb, w = 0.8, -0.3, 0.2
     d = np.array([0.0, 1.0, 0.0])
@@ -849,17 +852,25 @@ def test_mis_directions_estimate_the_second_order_phase_product():
     from numba import njit
 
     @njit
-    def estimate(n):  # compiled: the random state stays an unsigned 64-bit integer
-        state = _seed(7, 0, 0)
+    def estimate(n, seed, sequence):  # compiled: the random state stays an unsigned 64-bit integer
+        state = _seed(seed, 0, 0)
+        u = np.empty(SEQUENCE_DIMS)
+        shift = np.empty(SEQUENCE_DIMS)
+        for j in range(SEQUENCE_DIMS):
+            state, shift[j] = _uniform(state)
         total, worst = 0.0, 0.0
-        for _ in range(n):
-            ex, ey, ez, weight, state = _mis_direction(d[0], d[1], d[2], s[0], s[1], s[2], gf, gb, w, state)
-            total += weight * _phase(ex * s[0] + ey * s[1] + ez * s[2], gf, gb, w)
-            worst = max(worst, weight)
-        return total, worst
+        for i in range(n):
+            for j in range(SEQUENCE_DIMS):
+                if sequence:
+                    u[j] = (shift[j] + (i + 1) * SEQUENCE_STEPS[j]) % 1.0
+                else:
+                    state, u[j] = _uniform(state)
+            for first in range(2, SEQUENCE_DIMS, 4):  # the path's own direction and each split's
+                ex, ey, ez, weight = _mis_direction(d[0], d[1], d[2], s[0], s[1], s[2], gf, gb, w, u, first)
+                total += weight * _phase(ex * s[0] + ey * s[1] + ez * s[2], gf, gb, w)
+                worst = max(worst, weight)
+        return total / (n * ((SEQUENCE_DIMS - 2) // 4)), worst
 
-    n = 400_000
-    total, worst = estimate(n)
     theta = (np.arange(1200) + 0.5) * math.pi / 1200
     phi = (np.arange(600) + 0.5) * 2 * math.pi / 600
     t, p = np.meshgrid(theta, phi, indexing="ij")
@@ -867,8 +878,12 @@ def test_mis_directions_estimate_the_second_order_phase_product():
     cd, cs = e @ d, e @ s
     integral = float((two_lobe_hg(cd, gf, gb, w) * two_lobe_hg(cs, gf, gb, w) * np.sin(t)).sum()
                      * (math.pi / 1200) * (2 * math.pi / 600))
-    assert total / n == pytest.approx(integral, rel=0.02)
-    assert worst <= 1.0 / VIEW_LOBE_SHARE + 1e-9
+    for sequence in (False, True):
+        mean, worst = estimate(400_000, 7, sequence)
+        assert mean == pytest.approx(integral, rel=0.02)
+        assert worst <= 1.0 / VIEW_LOBE_SHARE + 1e-9
+    spread = {sequence: np.std([estimate(256, seed, sequence)[0] for seed in range(64)]) for sequence in (False, True)}
+    assert spread[True] * 1.5 < spread[False], spread  # measured: 2.0 times less
 
 
 def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():

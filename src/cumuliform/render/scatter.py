@@ -7,11 +7,12 @@ Estimator, per camera path (backward from the camera, sun only):
 
 * vertex 0: the first collision along the camera ray (delta tracking in the true medium; a ray that crosses the
   cloud without one is drawn again through another point of its cell, up to ``FIRST_COLLISION_TRIES`` times,
-  so that the paths estimate the light per unit opacity, and a thin rim's paths are not mostly empty). Its sun term is single
-  scattering, which the march computes exactly, so it adds nothing here. The direction out of it is drawn from
-  the phase function around the view with probability ``VIEW_LOBE_SHARE``, else around the sun (one-sample MIS:
-  the second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more second-order estimates are
-  made from it.
+  so that the paths estimate the light per unit opacity, and a thin rim's paths are not mostly empty). Its sun
+  term is single scattering, which the march computes exactly, so it adds nothing here. The direction out of it
+  is drawn from the phase function around the view with probability ``VIEW_LOBE_SHARE``, else around the sun
+  (one-sample MIS: the second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more
+  second-order estimates are made from it. The camera ray's point in its pixels and these directions come from
+  a quasi-random sequence per cell (``SEQUENCE_STEPS``), so that a cell's paths cover them evenly.
 * vertex 1: collision in the true medium; next-event estimation toward the sun with the true phase function and
   the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
   higher ones). Scatters on with the true phase function.
@@ -105,6 +106,23 @@ FIRST_COLLISION_TRIES = 4
 then estimate the light per unit opacity, which the renderer multiplies by the march's opacity. Over the nine
 accuracy views (four seeds, with the third vertex's pooling) 4 tries took the error from 7.35 to 7.15 % (fig6
 toward the sun 14.29 -> 13.63 %), 16 no further (docs/rendering.md section 4.1)."""
+
+SEQUENCE_DIMS = 2 + 4 * (SECOND_ORDER_SPLITS + 1)
+"""Dimensions of each cell's quasi-random sequence: the point in the cell's pixels, then the four uniforms of each
+direction out of the first vertex (the path's own and its second-order splits')."""
+
+
+def _kronecker_steps(dims: int) -> np.ndarray:
+    """The steps 1 / phi^j (j = 1 .. dims) of Roberts' R_d sequence, phi the positive root of x^(dims+1) = x + 1
+    (its generalised golden ratio): points ``frac(shift + n steps)`` fill the unit cube evenly for every n, so a
+    sequence may stop at any length and a second pass may go on where the first one stopped."""
+    x = 2.0
+    for _ in range(200):
+        x = (1.0 + x) ** (1.0 / (dims + 1))
+    return np.array([(x ** -(j + 1)) % 1.0 for j in range(dims)])
+
+
+SEQUENCE_STEPS = _kronecker_steps(SEQUENCE_DIMS)
 
 # the fields of a path's record (``ms_kernel``'s ``paths``)
 PATH_SUN = 0  # multiply scattered sun radiance per unit irradiance
@@ -270,30 +288,38 @@ def _phase(c, g_forward, g_back, back_weight):
 
 
 @njit(cache=True, fastmath=True, inline="always")
+def _phase_direction_at(dx, dy, dz, g_forward, g_back, back_weight, u1, u2, u3):
+    """The direction scattered from d by the two-lobe phase function for the uniforms u1 (which lobe), u2 (the
+    angle) and u3 (the azimuth)."""
+    g = g_back if u1 < back_weight else g_forward
+    return _turn(dx, dy, dz, _hg_cos(g, u2), 2.0 * math.pi * u3)
+
+
+@njit(cache=True, fastmath=True, inline="always")
 def _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state):
     """(ex, ey, ez, state): a direction scattered from d by the two-lobe phase function."""
     state, u1 = _uniform(state)
     state, u2 = _uniform(state)
     state, u3 = _uniform(state)
-    g = g_back if u1 < back_weight else g_forward
-    ex, ey, ez = _turn(dx, dy, dz, _hg_cos(g, u2), 2.0 * math.pi * u3)
+    ex, ey, ez = _phase_direction_at(dx, dy, dz, g_forward, g_back, back_weight, u1, u2, u3)
     return ex, ey, ez, state
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state):
-    """(ex, ey, ez, w, state): a direction out of a vertex reached along d, drawn from the phase function around
-    d with probability VIEW_LOBE_SHARE, else from the phase function around the sun's direction s (one-sample
-    MIS, balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 1 / VIEW_LOBE_SHARE, and ``phase(s.e)`` is the
-    second order's phase factor at the next vertex."""
-    state, u = _uniform(state)
-    if u < VIEW_LOBE_SHARE:
-        ex, ey, ez, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
+def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, u, first):
+    """(ex, ey, ez, w): a direction out of a vertex reached along d for the uniforms ``u[first:first + 4]``,
+    drawn from the phase function around d with probability VIEW_LOBE_SHARE, else from the phase function around
+    the sun's direction s (one-sample MIS, balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 1 /
+    VIEW_LOBE_SHARE, and ``phase(s.e)`` is the second order's phase factor at the next vertex."""
+    if u[first] < VIEW_LOBE_SHARE:
+        ex, ey, ez = _phase_direction_at(dx, dy, dz, g_forward, g_back, back_weight, u[first + 1], u[first + 2],
+                                         u[first + 3])
     else:
-        ex, ey, ez, state = _phase_direction(sx, sy, sz, g_forward, g_back, back_weight, state)
+        ex, ey, ez = _phase_direction_at(sx, sy, sz, g_forward, g_back, back_weight, u[first + 1], u[first + 2],
+                                         u[first + 3])
     pa = _phase(ex * dx + ey * dy + ez * dz, g_forward, g_back, back_weight)
     pb = _phase(ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
-    return ex, ey, ez, pa / (VIEW_LOBE_SHARE * pa + (1.0 - VIEW_LOBE_SHARE) * pb), state
+    return ex, ey, ez, pa / (VIEW_LOBE_SHARE * pa + (1.0 - VIEW_LOBE_SHARE) * pb)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -317,10 +343,11 @@ def _importance(f, ts):
 @njit_inlined
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
              sp, sun_occ, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s,
-             physical, skyview, geo, below, has_ground, ground_far, stack, rec):
+             physical, skyview, geo, below, has_ground, ground_far, stack, rec, seq):
     """The state after one camera ray's path, whose record (``PATH_FIELDS``: the multiply scattered sun radiance
     per unit irradiance, its second order, the sky's r, g, b when ``physical``, ...) it writes into ``rec`` (see
-    the module docstring). ``stack`` (rows >= 1, 8) holds the split copies waiting to be walked."""
+    the module docstring). ``stack`` (rows >= 1, 8) holds the split copies waiting to be walked; ``seq``
+    (``SEQUENCE_DIMS`` uniforms, from the third on) the uniforms of the directions out of the first vertex."""
     sx = sun_dir[0]
     sy = sun_dir[1]
     sz = sun_dir[2]
@@ -371,8 +398,9 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             weight *= albedo
             # the second order, estimated SECOND_ORDER_SPLITS more times from this vertex: its variance (the
             # phase function's forward peak, where the next vertex falls) dominates views toward the sun
-            for _ in range(SECOND_ORDER_SPLITS):
-                ex, ey, ez, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
+            for split in range(SECOND_ORDER_SPLITS):
+                ex, ey, ez, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq,
+                                               6 + 4 * split)
                 t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, 1.0, brick,
                                          origin, h, state)
                 if t2 >= 0.0:
@@ -382,7 +410,7 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                         ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
                     radiance += e
                     second += e
-            dx, dy, dz, w, state = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, state)
+            dx, dy, dz, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq, 2)
             weight *= w
             depth = 1
             continue
@@ -453,7 +481,12 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
     """``samples[r, q]`` paths per cell through uniformly random points of its block of ``block`` x ``block``
     image pixels (clipped at the image's edge), the k-th one's record (``PATH_FIELDS``) in row ``first[r * cols +
     q] + k`` of ``paths``; a camera ray that does not collide is drawn again, ``tries`` rays at most
-    (``FIRST_COLLISION_TRIES``). Each cell of each ``stream`` (pass) draws its own random numbers."""
+    (``FIRST_COLLISION_TRIES``). Each cell of each ``stream`` (pass) draws its own random numbers. The first ray
+    of each path takes its point in the pixels and its directions out of the first vertex from the cell's
+    quasi-random sequence (``SEQUENCE_STEPS``, randomly shifted per cell and pass), the k-th path its point k + 1:
+    the paths of a cell spread evenly over those dimensions, where the second order's variance lies; the rays
+    drawn again take random numbers. (One sequence continued through both passes measured the same, and a cell
+    with one more path would then change all its second pass's paths.)"""
     nz, ny, nx = density.shape
     lo = np.array([origin[0], origin[1], origin[2]])
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
@@ -463,12 +496,17 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
     for t in prange(rows):
         r = (t * stride) % rows  # each thread's share spread over the image (``kernels.spread_stride``)
         stack = np.empty((STACK, 8))
+        u = np.empty(SEQUENCE_DIMS)
+        shift = np.empty(SEQUENCE_DIMS)
         for q in range(cols):
             y0 = r * block
             x0 = q * block
             bh = min(block, height - y0)
             bw = min(block, width - x0)
             state = _seed(seed, 2 * r + stream, q)
+            shift_state = _seed(seed, 2 * (rows + r) + stream, q)
+            for j in range(SEQUENCE_DIMS):
+                shift_state, shift[j] = _uniform(shift_state)
             for k in range(samples[r, q]):
                 rec = paths[first[r * cols + q] + k]
                 # a while loop, not a for loop with a break: Numba 0.68 miscompiled a draft with the latter (the
@@ -476,10 +514,15 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                 attempt = 0
                 while attempt < tries and (attempt == 0 or rec[PATH_HIT] == 0.0):
                     attempt += 1
-                    state, u1 = _uniform(state)
-                    state, u2 = _uniform(state)
-                    yv = (1.0 - 2.0 * (y0 + u1 * bh) / height) * tan_half
-                    xv = (2.0 * (x0 + u2 * bw) / width - 1.0) * tan_half * aspect
+                    if attempt == 1:
+                        point = float(k + 1)
+                        for j in range(SEQUENCE_DIMS):
+                            u[j] = (shift[j] + point * SEQUENCE_STEPS[j]) % 1.0
+                    else:
+                        for j in range(SEQUENCE_DIMS):
+                            state, u[j] = _uniform(state)
+                    yv = (1.0 - 2.0 * (y0 + u[0] * bh) / height) * tan_half
+                    xv = (2.0 * (x0 + u[1] * bw) / width - 1.0) * tan_half * aspect
                     dx = forward[0] + xv * right[0] + yv * true_up[0]
                     dy = forward[1] + xv * right[1] + yv * true_up[1]
                     dz = forward[2] + xv * right[2] + yv * true_up[2]
@@ -487,4 +530,5 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                     state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density,
                                      scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ,
                                      sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s,
-                                     back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, rec)
+                                     back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, rec,
+                                     u)
