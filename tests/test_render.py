@@ -843,8 +843,8 @@ def test_mis_directions_estimate_the_second_order_phase_product():
     phase(d . e) phase(s . e) over the sphere (quadrature) for pseudo-random uniforms and for the sequence, every
     weight at most 1 / VIEW_LOBE_SHARE; the sequence's estimates (randomly shifted) spread at least 1.5 times less
     than pseudo-random ones of the same length, which is what it is there for."""
-    from cumuliform.render.scatter import SEQUENCE_DIMS, SEQUENCE_STEPS, VIEW_LOBE_SHARE, _mis_direction, _phase, \
-        _seed, _uniform
+    from cumuliform.render.scatter import SEQUENCE_DIMS, SEQUENCE_DIRECTIONS, VIEW_LOBE_SHARE, _mis_direction, \
+        _phase, _seed, _sequence_point, _uniform
 
     gf, gb, w = 0.8, -0.3, 0.2
     d = np.array([0.0, 1.0, 0.0])
@@ -860,16 +860,16 @@ def test_mis_directions_estimate_the_second_order_phase_product():
             state, shift[j] = _uniform(state)
         total, worst = 0.0, 0.0
         for i in range(n):
-            for j in range(SEQUENCE_DIMS):
-                if sequence:
-                    u[j] = (shift[j] + (i + 1) * SEQUENCE_STEPS[j]) % 1.0
-                else:
+            if sequence:
+                _sequence_point(shift, float(i + 1), u)
+            else:
+                for j in range(SEQUENCE_DIMS):
                     state, u[j] = _uniform(state)
-            for first in range(2, SEQUENCE_DIMS, 4):  # the path's own direction and each split's
+            for first in range(SEQUENCE_DIRECTIONS, SEQUENCE_DIMS, 4):  # the path's own direction and each split's
                 ex, ey, ez, weight = _mis_direction(d[0], d[1], d[2], s[0], s[1], s[2], gf, gb, w, u, first)
                 total += weight * _phase(ex * s[0] + ey * s[1] + ez * s[2], gf, gb, w)
                 worst = max(worst, weight)
-        return total / (n * ((SEQUENCE_DIMS - 2) // 4)), worst
+        return total / (n * ((SEQUENCE_DIMS - SEQUENCE_DIRECTIONS) // 4)), worst
 
     theta = (np.arange(1200) + 0.5) * math.pi / 1200
     phi = (np.arange(600) + 0.5) * 2 * math.pi / 600

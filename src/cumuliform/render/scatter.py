@@ -107,15 +107,18 @@ then estimate the light per unit opacity, which the renderer multiplies by the m
 accuracy views (four seeds, with the third vertex's pooling) 4 tries took the error from 7.35 to 7.15 % (fig6
 toward the sun 14.29 -> 13.63 %), 16 no further (docs/rendering.md section 4.1)."""
 
-SEQUENCE_DIMS = 2 + 4 * (SECOND_ORDER_SPLITS + 1)
-"""Dimensions of each cell's quasi-random sequence: the point in the cell's pixels, then the four uniforms of each
-direction out of the first vertex (the path's own and its second-order splits')."""
+SEQUENCE_DIRECTIONS = 2
+"""Where the directions' uniforms start in each point of a cell's quasi-random sequence: the first two are the
+point in the cell's pixels, then come four per direction out of the first vertex, the path's own and then its
+second-order splits'."""
+SEQUENCE_DIMS = SEQUENCE_DIRECTIONS + 4 * (SECOND_ORDER_SPLITS + 1)
+"""Dimensions of each cell's quasi-random sequence."""
 
 
 def _kronecker_steps(dims: int) -> np.ndarray:
     """The steps 1 / phi^j (j = 1 .. dims) of Roberts' R_d sequence, phi the positive root of x^(dims+1) = x + 1
     (its generalised golden ratio): points ``frac(shift + n steps)`` fill the unit cube evenly for every n, so a
-    sequence may stop at any length and a second pass may go on where the first one stopped."""
+    cell's sequence may stop after any number of paths (``_sequence_point``)."""
     x = 2.0
     for _ in range(200):
         x = (1.0 + x) ** (1.0 / (dims + 1))
@@ -123,6 +126,14 @@ def _kronecker_steps(dims: int) -> np.ndarray:
 
 
 SEQUENCE_STEPS = _kronecker_steps(SEQUENCE_DIMS)
+
+
+@njit(cache=True, inline="always")
+def _sequence_point(shift, n, out):
+    """The n-th point (n >= 1) of the sequence shifted by ``shift`` (a Cranley-Patterson rotation: each point
+    uniform on the unit cube) into ``out``."""
+    for j in range(SEQUENCE_DIMS):
+        out[j] = (shift[j] + n * SEQUENCE_STEPS[j]) % 1.0
 
 # the fields of a path's record (``ms_kernel``'s ``paths``)
 PATH_SUN = 0  # multiply scattered sun radiance per unit irradiance
@@ -347,7 +358,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
     """The state after one camera ray's path, whose record (``PATH_FIELDS``: the multiply scattered sun radiance
     per unit irradiance, its second order, the sky's r, g, b when ``physical``, ...) it writes into ``rec`` (see
     the module docstring). ``stack`` (rows >= 1, 8) holds the split copies waiting to be walked; ``seq``
-    (``SEQUENCE_DIMS`` uniforms, from the third on) the uniforms of the directions out of the first vertex."""
+    (``SEQUENCE_DIMS`` uniforms, from ``SEQUENCE_DIRECTIONS`` on) the uniforms of the directions out of the
+    first vertex."""
     sx = sun_dir[0]
     sy = sun_dir[1]
     sz = sun_dir[2]
@@ -400,7 +412,7 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             # phase function's forward peak, where the next vertex falls) dominates views toward the sun
             for split in range(SECOND_ORDER_SPLITS):
                 ex, ey, ez, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq,
-                                               6 + 4 * split)
+                                               SEQUENCE_DIRECTIONS + 4 * (split + 1))
                 t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, 1.0, brick,
                                          origin, h, state)
                 if t2 >= 0.0:
@@ -410,7 +422,8 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                         ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
                     radiance += e
                     second += e
-            dx, dy, dz, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq, 2)
+            dx, dy, dz, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq,
+                                           SEQUENCE_DIRECTIONS)
             weight *= w
             depth = 1
             continue
@@ -515,9 +528,7 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                 while attempt < tries and (attempt == 0 or rec[PATH_HIT] == 0.0):
                     attempt += 1
                     if attempt == 1:
-                        point = float(k + 1)
-                        for j in range(SEQUENCE_DIMS):
-                            u[j] = (shift[j] + point * SEQUENCE_STEPS[j]) % 1.0
+                        _sequence_point(shift, float(k + 1), u)
                     else:
                         for j in range(SEQUENCE_DIMS):
                             state, u[j] = _uniform(state)
