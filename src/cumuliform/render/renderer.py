@@ -88,6 +88,12 @@ MS_FILTER_REST_KAPPA = 3.0
 """The noise term's scale for the rest, whose noise is larger and whose light smoother than the second order's
 (with today's range term, 2: 8.92 %, 2.5: 8.64 %, 3: 8.56 %, every view at least as good as with 2.5; with the
 range on the log, 3 had made fig6 toward the sun worse, 17.8 %)."""
+MS_FILTER_OWN_NOISE_PATHS = 16
+"""A cell with at least this many paths has its own noise in the filter's range term; one with fewer, the mean
+of its 3 x 3 neighbours' (a few paths say little about their spread). Pooled everywhere, a silver lining's cells
+(hundreds of paths each) took their noisier neighbours' noise and mixed with them: four seeds, the nine accuracy
+views, 6.92 -> 6.87 % (fig6 toward the sun 13.01 -> 12.78 %)."""
+
 MS_FILTER_IMPORTANCE_FLOOR = 1e-4
 """Least importance in the rest's guide (cells no path's second vertex reached, 0 there)."""
 MS_FILTER_OPACITY_RIDGE = 0.005
@@ -682,13 +688,13 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         else:
             guide = np.log(np.maximum(cell_lum, 1e-12) / np.maximum(cell_alpha, 1e-6))
         # the second order and the rest apart, each with its value per unit opacity and the variance of its
-        # estimate (pooled over 3 x 3 cells)
+        # estimate (its own, or over 3 x 3 cells where it has few paths: MS_FILTER_OWN_NOISE_PATHS)
         count = n[..., 0].astype(np.float64)
         occupied_cells = np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
 
         def moments(mean: np.ndarray, squares: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            var = np.maximum(squares / count - mean**2, 0.0)
-            return mean, _box3(var / count) / occupied_cells
+            noise = np.maximum(squares / count - mean**2, 0.0) / count
+            return mean, np.where(count >= MS_FILTER_OWN_NOISE_PATHS, noise, _box3(noise) / occupied_cells)
 
         mean = _path_moments(total, count, sun_weight)[0]
         second_mean = sun_weight * total[..., 5] / count

@@ -23,6 +23,8 @@ Estimator, per camera path (backward from the camera, sun only):
   with the scaled phase function through ``exp(-f tau_sun)``. Higher orders forget part of the forward peak's
   detail; what the scaling buys is a phase function with a 3x lower peak, which is where an exact estimator's
   variance comes from.
+  The flight to vertex 2 is a forced collision (``FORCED_VERTEX``): it always ends in the cloud, its weight
+  times the probability that it collides, and the light of the share that leaves is added at once.
   A weight window keeps the path weight times the light still to be found near ``1 / WINDOW``: Russian roulette
   below it, splitting above it (the copies wait on a small stack).
 
@@ -33,7 +35,8 @@ et al. 2016): the diffuse light beyond the third vertex is the same for every pa
 paths from many pixels estimate it together, and each pixel's first three vertices stay its own.
 
 Free flights are delta tracking against per-brick majorants (``brick_majorant``), crossing empty bricks in jumps
-(``kernels.brick_clearance``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
+(``kernels.brick_clearance``); forced collisions march the extinction in steps of ``FORCED_STEP`` voxels,
+crossing the same empty bricks (``_forced_collision``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
 of every pass has its own random stream, seeded from (seed, pass, cell): the image does not depend on the thread
 count. The kernel returns one record per path; the renderer sums them per cell (with their squares, so that it
 can spend a second pass where the first one's paths disagree), with the second order alone and the weight
@@ -106,6 +109,27 @@ FIRST_COLLISION_TRIES = 4
 then estimate the light per unit opacity, which the renderer multiplies by the march's opacity. Over the nine
 accuracy views (four seeds, with the third vertex's pooling) 4 tries took the error from 7.35 to 7.15 % (fig6
 toward the sun 14.29 -> 13.63 %), 16 no further (docs/rendering.md section 4.1)."""
+
+FORCED_VERTEX = 2
+"""The flight to this vertex (the third: out of the second-order vertex) is a forced collision
+(``_forced_collision``): it always ends in the cloud, its weight times the probability that it collides, and the
+light of the share that leaves is added at once. Out of a thin rim a free flight mostly leaves, and that lottery
+made the third order the noisiest part of the light toward the sun (its variance per path 141 times its squared
+mean on fig6's view, 81 with the collision forced). Four seeds, the nine accuracy views against the exact path
+tracer: 6.87 -> 6.74 % (docs/rendering.md section 4.1), the path tracer 3-5 % slower in fig5's frame. Forcing
+the flights to the second and fourth vertices too (and the second-order splits') took the views to 6.31 %, but
+each path then cost about a third more in fig5's frame; with 15 % fewer paths to pay for it, 6.58 % and still
+slower."""
+
+FORCED_FLOOR = 0.5
+"""A forced flight whose collision probability p is below this goes on with probability p / FORCED_FLOOR, its
+weight times FORCED_FLOOR (unbiased): the faint flights out of thin cloud cost a walk each and bring little."""
+
+FORCED_STEP = 0.5
+"""Step (voxels) of the march that finds a forced collision (midpoint extinction, exact within a step)."""
+
+FORCED_DEPTH = 7.0
+"""Optical depth at which that march stops: what lies beyond (e^-7 of the light) is left out."""
 
 SEQUENCE_DIRECTIONS = 2
 """Where the directions' uniforms start in each point of a cell's quasi-random sequence: the first two are the
@@ -265,6 +289,74 @@ def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj
     return -1.0, state
 
 
+@njit_inlined
+def _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clear, brick, origin, h):
+    """(t, dt, sigma): the next step of ``FORCED_STEP`` voxels from t along d with extinction in an occupied brick
+    (empty bricks are crossed in jumps, as ``_free_flight`` does), sigma ``scale`` x the density at its midpoint;
+    dt = 0 once the ray reaches t_end."""
+    nz, ny, nx = density.shape
+    mz, my, mx = maj.shape
+    inv_h = 1.0 / h
+    while t < t_end:
+        ux = (ox + t * dx - origin[0]) * inv_h - 0.5
+        uy = (oy + t * dy - origin[1]) * inv_h - 0.5
+        uz = (oz + t * dz - origin[2]) * inv_h - 0.5
+        bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
+        by = min(max(int(math.floor(uy / brick)), 0), my - 1)
+        bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+        if maj[bz, by, bx] <= 0.0:
+            t_exit = brick_exit(t, t_end, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-7 * h
+            t = max(t_exit, t + (clear[bz, by, bx] - 1.0) * brick * h)
+            continue
+        dt = min(FORCED_STEP * h, t_end - t)
+        tm = t + 0.5 * dt
+        i0, i1, fx = _axis((ox + tm * dx - origin[0]) * inv_h - 0.5, nx)
+        j0, j1, fy = _axis((oy + tm * dy - origin[1]) * inv_h - 0.5, ny)
+        k0, k1, fz = _axis((oz + tm * dz - origin[2]) * inv_h - 0.5, nz)
+        return t, dt, scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+    return t, 0.0, 0.0
+
+
+@njit_inlined
+def _forced_collision(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, brick, origin, h, state):
+    """(P, t, state): the probability P that a flight from o along d collides before it leaves the grid's box
+    [lo, hi] (extinction ``scale`` x density, marched: ``_extinction_step``, up to ``FORCED_DEPTH``), and a
+    collision distance t drawn from the flight's distribution given that it collides (t = -1 where P = 0).
+    Two marches: the first sums the optical depth, the second stops where the collision's cumulative
+    probability reaches a uniform share of P."""
+    t0, t_end = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+    t0 = max(t0, 0.0)
+    tau = 0.0
+    t = t0
+    while tau <= FORCED_DEPTH:
+        t, dt, sigma = _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clear, brick,
+                                        origin, h)
+        if dt <= 0.0:
+            break
+        tau += sigma * dt
+        t += dt
+    p = 1.0 - math.exp(-tau)
+    if p <= 0.0:
+        return 0.0, -1.0, state
+    state, u = _uniform(state)
+    target = u * p
+    t = t0
+    tau = 0.0
+    reached = 0.0
+    while True:
+        t, dt, sigma = _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clear, brick,
+                                        origin, h)
+        if dt <= 0.0:  # rounding left the target a hair beyond the last step
+            return p, max(t - 1e-6 * h, t0), state
+        through = math.exp(-tau)
+        here = through * (1.0 - math.exp(-sigma * dt))
+        if sigma > 0.0 and reached + here >= target:
+            return p, t + min(-math.log(max(1.0 - (target - reached) / through, 1e-12)) / sigma, dt), state
+        reached += here
+        tau += sigma * dt
+        t += dt
+
+
 @njit(cache=True, fastmath=True, inline="always")
 def _sun_depth(x, y, z, tau_p, perm, iperm, sp, sun_occ, density, scale, origin, h):
     """The sun's optical depth from world point (x, y, z) (``kernels.sun_depth_at``, the march's)."""
@@ -386,8 +478,27 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             depth = int(stack[waiting, 7])
         scaled = depth >= DELTA_M_FROM
         k = f if scaled else 1.0
-        t, state = _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, clear, k, brick, origin, h,
-                                state)
+        if depth == FORCED_VERTEX:
+            p, t, state = _forced_collision(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, clear, brick,
+                                            origin, h, state)
+            if physical and 0.0 < p < 1.0:  # the share of the flight that leaves brings its light now
+                er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
+                                              ground_far)
+                leaving = weight * (1.0 - p)
+                sky_r += leaving * er
+                sky_g += leaving * eg
+                sky_b += leaving * eb
+            if 0.0 < p < FORCED_FLOOR:  # Russian roulette: a faint flight goes on with probability p / FLOOR
+                state, survive = _uniform(state)
+                if survive * FORCED_FLOOR >= p:
+                    weight = 0.0
+                    continue
+                p = FORCED_FLOOR
+            if p > 0.0:
+                weight *= p
+        else:
+            t, state = _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, clear, k, brick, origin,
+                                    h, state)
         if t < 0.0:  # the path leaves the grid
             if physical and depth >= 1:
                 er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
