@@ -248,6 +248,19 @@ def _turn(dx, dy, dz, c, phi):
     return ex * n, ey * n, ez * n
 
 
+@njit(cache=True, fastmath=True, inline="always")
+def _brick_at(t, ox, oy, oz, dx, dy, dz, origin, inv_h, brick, mz, my, mx):
+    """(ux, uy, uz, bx, by, bz): the voxel-centre coordinates of o + t d and the index of the brick it lies in
+    (clamped to the grid's bricks)."""
+    ux = (ox + t * dx - origin[0]) * inv_h - 0.5
+    uy = (oy + t * dy - origin[1]) * inv_h - 0.5
+    uz = (oz + t * dz - origin[2]) * inv_h - 0.5
+    bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
+    by = min(max(int(math.floor(uy / brick)), 0), my - 1)
+    bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+    return ux, uy, uz, bx, by, bz
+
+
 @njit_inlined
 def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj_scale, brick, origin, h, state):
     """Delta tracking from o along d through the grid's box [lo, hi] against the brick majorants (times
@@ -260,12 +273,7 @@ def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj
     t, t_end = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
     t = max(t, 0.0)
     while t < t_end:
-        ux = (ox + t * dx - origin[0]) * inv_h - 0.5
-        uy = (oy + t * dy - origin[1]) * inv_h - 0.5
-        uz = (oz + t * dz - origin[2]) * inv_h - 0.5
-        bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
-        by = min(max(int(math.floor(uy / brick)), 0), my - 1)
-        bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+        ux, uy, uz, bx, by, bz = _brick_at(t, ox, oy, oz, dx, dy, dz, origin, inv_h, brick, mz, my, mx)
         t_exit = brick_exit(t, t_end, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-7 * h
         m = maj[bz, by, bx] * maj_scale
         if m <= 0.0:
@@ -298,12 +306,7 @@ def _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clea
     mz, my, mx = maj.shape
     inv_h = 1.0 / h
     while t < t_end:
-        ux = (ox + t * dx - origin[0]) * inv_h - 0.5
-        uy = (oy + t * dy - origin[1]) * inv_h - 0.5
-        uz = (oz + t * dz - origin[2]) * inv_h - 0.5
-        bx = min(max(int(math.floor(ux / brick)), 0), mx - 1)
-        by = min(max(int(math.floor(uy / brick)), 0), my - 1)
-        bz = min(max(int(math.floor(uz / brick)), 0), mz - 1)
+        ux, uy, uz, bx, by, bz = _brick_at(t, ox, oy, oz, dx, dy, dz, origin, inv_h, brick, mz, my, mx)
         if maj[bz, by, bx] <= 0.0:
             t_exit = brick_exit(t, t_end, ux, uy, uz, dx, dy, dz, bx, by, bz, mx, my, mz, brick, h) + 1e-7 * h
             t = max(t_exit, t + (clear[bz, by, bx] - 1.0) * brick * h)
