@@ -1052,7 +1052,7 @@ def test_a_forced_collision_has_the_flights_probability_and_distance_distributio
     draws = []
     for _ in range(4000):
         p, t, state = scatter._forced_collision(-5.0, 40.0, 40.0, 1.0, 0.0, 0.0, lo, hi, density, sigma, maj, clear,
-                                                scatter.MS_BRICK, origin, h, np.uint64(state))  # (a Python int back)
+                                                scatter.MS_BRICK, origin, h, np.uint64(state))  # returned as a Python int
         draws.append(t - 5.0)
     assert p == pytest.approx(1.0 - math.exp(-occupied), rel=5e-3)
     t = np.array(draws) / h  # voxels from the box's face

@@ -36,9 +36,9 @@ paths from many pixels estimate it together, and each pixel's first three vertic
 
 Free flights are delta tracking against per-brick majorants (``brick_majorant``), crossing empty bricks in jumps
 (``kernels.brick_clearance``); forced collisions march the extinction in steps of ``FORCED_STEP`` voxels,
-crossing the same empty bricks (``_forced_collision``); the sun's optical depth at a vertex is the march's (``kernels.sun_depth_at``). Every cell
-of every pass has its own random stream, seeded from (seed, pass, cell): the image does not depend on the thread
-count. The kernel returns one record per path; the renderer sums them per cell (with their squares, so that it
+crossing the same empty bricks (``_forced_collision``); the sun's optical depth at a vertex is the march's
+(``kernels.sun_depth_at``). Every cell of every pass has its own random stream, seeded from (seed, pass, cell):
+the image does not depend on the thread count. The kernel returns one record per path; the renderer sums them per cell (with their squares, so that it
 can spend a second pass where the first one's paths disagree), with the second order alone and the weight
 window's importance at the second vertex, so that it can filter the second order apart from the diffuse rest and
 guide the rest's filter.
@@ -60,7 +60,7 @@ from numba import njit, prange
 
 from cumuliform.render import sky_kernels as SK
 from cumuliform.render.jit import njit_inlined
-from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _trilinear, box_interval, brick_exit,
+from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _sigma_at, box_interval, brick_exit,
                                        spread_stride, sun_depth_at)
 
 __all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK", "PATH_FIELDS"]
@@ -287,10 +287,8 @@ def _free_flight(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, maj
             if t >= t_exit:
                 t = t_exit
                 break
-            i0, i1, fx = _axis((ox + t * dx - origin[0]) * inv_h - 0.5, nx)
-            j0, j1, fy = _axis((oy + t * dy - origin[1]) * inv_h - 0.5, ny)
-            k0, k1, fz = _axis((oz + t * dz - origin[2]) * inv_h - 0.5, nz)
-            sigma = scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+            sigma = _sigma_at(density, scale, (oz + t * dz - origin[2]) * inv_h - 0.5,
+                              (oy + t * dy - origin[1]) * inv_h - 0.5, (ox + t * dx - origin[0]) * inv_h - 0.5)
             state, u = _uniform(state)
             if u * m < sigma:
                 return t, state
@@ -313,10 +311,8 @@ def _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clea
             continue
         dt = min(FORCED_STEP * h, t_end - t)
         tm = t + 0.5 * dt
-        i0, i1, fx = _axis((ox + tm * dx - origin[0]) * inv_h - 0.5, nx)
-        j0, j1, fy = _axis((oy + tm * dy - origin[1]) * inv_h - 0.5, ny)
-        k0, k1, fz = _axis((oz + tm * dz - origin[2]) * inv_h - 0.5, nz)
-        return t, dt, scale * _trilinear(density, k0, k1, fz, j0, j1, fy, i0, i1, fx)
+        return t, dt, _sigma_at(density, scale, (oz + tm * dz - origin[2]) * inv_h - 0.5,
+                                (oy + tm * dy - origin[1]) * inv_h - 0.5, (ox + tm * dx - origin[0]) * inv_h - 0.5)
     return t, 0.0, 0.0
 
 
