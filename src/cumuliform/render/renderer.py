@@ -184,9 +184,11 @@ class RenderSettings:
     antialias: bool = True
     """With supersample 1: march the pixels that differ most from a neighbour again with 2 x 2 rays, and those the
     2 x 2 rays changed most with 4 x 4 (adaptive supersampling of silhouettes, thin rims and shadow edges)."""
-    antialias_budget: float = 1.0
-    """Extra rays of ``antialias`` at most, per pixel (0..8): fig5 at 160 x 90 takes all of them, for 1.3x the time
-    of one ray per pixel."""
+    antialias_budget: float = 2.0
+    """Extra rays of ``antialias`` at most, per pixel (0..8), half of them the first level's. fig5 at 160 x 90
+    takes 1.0 (its first level's whole share; 1.5 % from 4 x 4 supersampling, 1.9 % with a budget of 1.0), at
+    1280 x 720 0.03; the small, high-contrast views toward the sun take it all (fig6's: 12.98 -> 12.33 % against
+    the exact path tracer, four seeds; docs/rendering.md section 4)."""
     antialias_tolerance: float = 0.02
     """Each level of ``antialias`` stops once the pixels it leaves have an error estimate (their contrast; the
     change the first level made) whose RMS is at most this fraction of the image's mean radiance (0..1; 0: the
