@@ -890,25 +890,25 @@ def test_mis_directions_estimate_the_second_order_phase_product():
 
 
 def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
-    """The second pass shares its budget in proportion to the cells' (pooled) standard deviation per path: a
-    noisy half gets more paths than a quiet one, every occupied cell keeps a floor, empty cells get none."""
-    from cumuliform.render.renderer import _adaptive_samples
+    """The second pass shares its budget in proportion to the cells' (pooled) standard deviation per path to the
+    power ADAPTIVE_EXPONENT: a noisy half gets that many more paths than a quiet one, every occupied cell keeps a
+    floor, empty cells get none."""
+    from cumuliform.render.renderer import ADAPTIVE_EXPONENT, _adaptive_samples
 
     rows, cols, n0 = 8, 12, 4
     pilot_n = np.full((rows, cols), n0, dtype=np.int32)
     pilot_n[:, -2:] = 0  # empty
     pilot = np.zeros((rows, cols, 5))
-    rng = np.random.default_rng(3)
     for r in range(rows):
         for c in range(cols - 2):
-            spread = 1.0 if c < 5 else 0.05  # the left cells' paths disagree 20x more
-            x = 1.0 + spread * rng.standard_normal(n0)
+            spread = 1.0 if c < 5 else 0.25  # the left cells' paths disagree 4x more
+            x = 1.0 + spread * np.array([1.0, -1.0, 1.0, -1.0])  # variance spread^2 exactly
             pilot[r, c, 0] = x.sum()
             pilot[r, c, 4] = (x * x).sum()
     extra = _adaptive_samples(pilot, pilot_n, 10_000, 1.0)
     assert abs(int(extra.sum()) - 10_000) <= rows * cols
     assert (extra[:, -2:] == 0).all() and (extra[:, :-2] > 0).all()
-    assert extra[:, :4].mean() > 8 * extra[:, 6:-2].mean()
+    assert extra[:, :4].mean() / extra[:, 6:-2].mean() == pytest.approx(4.0**ADAPTIVE_EXPONENT, rel=0.02)
     assert (_adaptive_samples(pilot, pilot_n, 0, 1.0) == 0).all()
 
 

@@ -821,6 +821,14 @@ ADAPTIVE_PILOT = 0.25
 """Share of the path budget spent evenly (at least one path per cell) before the rest goes where the paths
 disagree most (docs/rendering.md section 4.1)."""
 
+ADAPTIVE_EXPONENT = 1.5
+"""The second pass shares its paths in proportion to each cell's standard deviation per path to this power. 1
+minimises the sum of the cells' variances before the filter; but the filter then takes most of the noise of
+the smooth cells away and little of the rims' (a one-cell silver lining mixes with nothing), so the rims'
+paths are worth more than that. Four seeds, the nine accuracy views against the exact path tracer: 6.65 %
+(1), 6.58 % (1.25), 6.58 % (1.5: fig6 toward the sun 12.33 -> 12.07 %, the primitive toward the sun 7.75 ->
+7.53 %), 6.59 % (1.75); 2 made fig6's views worse again (docs/rendering.md section 4.1)."""
+
 
 def _ms_allocation(occupied: np.ndarray, settings: RenderSettings) -> tuple[np.ndarray, int]:
     """(pilot paths per cell (int32), paths left for the adaptive pass): ``ms_samples`` per occupied cell on
@@ -838,16 +846,16 @@ def _paths_per_cell(cells: int, settings: RenderSettings) -> int:
 
 def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_weight: float) -> np.ndarray:
     """Paths per cell (int32) for the second pass: ``budget`` shared in proportion to each cell's standard
-    deviation per path (the pilot's, pooled over its 3 x 3 neighbours: a few paths per cell say little alone),
-    which minimises the sum of the cells' variances; every occupied cell keeps a floor of a tenth of the mean
-    share, and none takes more than 16 times it."""
+    deviation per path (the pilot's, pooled over its 3 x 3 neighbours: a few paths per cell say little alone) to
+    the power ``ADAPTIVE_EXPONENT``; every occupied cell keeps a floor of a tenth of the mean share, and none
+    takes more than 16 times it."""
     if budget <= 0:
         return np.zeros_like(pilot_n)
     occupied = pilot_n > 0
     n = np.maximum(pilot_n, 1).astype(np.float64)
     var = _path_moments(pilot, n, sun_weight)[1] * occupied
     pooled = _box3(var * n) / np.maximum(_box3(n * occupied), 1.0)
-    sigma = np.sqrt(pooled) * occupied
+    sigma = pooled ** (0.5 * ADAPTIVE_EXPONENT) * occupied
     if not sigma.any():
         share = occupied.astype(np.float64)
     else:
