@@ -855,12 +855,12 @@ def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_w
     n = np.maximum(pilot_n, 1).astype(np.float64)
     var = _path_moments(pilot, n, sun_weight)[1] * occupied
     pooled = _box3(var * n) / np.maximum(_box3(n * occupied), 1.0)
-    sigma = pooled ** (0.5 * ADAPTIVE_EXPONENT) * occupied
-    if not sigma.any():
+    weight = pooled ** (0.5 * ADAPTIVE_EXPONENT) * occupied  # the deviation to the power ADAPTIVE_EXPONENT
+    if not weight.any():
         share = occupied.astype(np.float64)
     else:
-        mean_sigma = float(sigma[occupied].mean())
-        share = np.clip(sigma, 0.1 * mean_sigma, 16.0 * mean_sigma) * occupied
+        mean_weight = float(weight[occupied].mean())
+        share = np.clip(weight, 0.1 * mean_weight, 16.0 * mean_weight) * occupied
     return np.rint(budget * share / share.sum()).astype(np.int32)
 
 
