@@ -141,13 +141,20 @@ def _catmull_rom(t):
 @njit(cache=True, fastmath=True, inline="always")
 def _cubic_plane(a, k, q1, q2):
     """Catmull-Rom interpolation of plane ``a[k]`` at (q1, q2) (clamped to the centres), limited to the range of
-    the four nearest values (no overshoot, so no negative optical depth)."""
+    the four nearest values (no overshoot, so no negative optical depth; where those four are 0, as in the clear
+    air of most of a cloud field's grid, that range is 0 and the cubic is not computed)."""
     n1 = a.shape[1]
     n2 = a.shape[2]
     q1 = min(max(q1, 0.0), n1 - 1.0)
     q2 = min(max(q2, 0.0), n2 - 1.0)
     j = min(int(q1), n1 - 1)
     i = min(int(q2), n2 - 1)
+    j1 = min(j + 1, n1 - 1)
+    i1 = min(i + 1, n2 - 1)
+    lo = min(min(a[k, j, i], a[k, j, i1]), min(a[k, j1, i], a[k, j1, i1]))
+    hi = max(max(a[k, j, i], a[k, j, i1]), max(a[k, j1, i], a[k, j1, i1]))
+    if hi == lo:
+        return lo
     w0, w1, w2, w3 = _catmull_rom(q1 - j)
     v0, v1, v2, v3 = _catmull_rom(q2 - i)
     acc = 0.0
@@ -163,10 +170,6 @@ def _cubic_plane(a, k, q1, q2):
             acc += w2 * row
         else:
             acc += w3 * row
-    j1 = min(j + 1, n1 - 1)
-    i1 = min(i + 1, n2 - 1)
-    lo = min(min(a[k, j, i], a[k, j, i1]), min(a[k, j1, i], a[k, j1, i1]))
-    hi = max(max(a[k, j, i], a[k, j, i1]), max(a[k, j1, i], a[k, j1, i1]))
     return min(max(acc, lo), hi)
 
 
@@ -189,6 +192,15 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
     o2 = d2 / a0
     step = 1 if d0 > 0.0 else -1
     first = n0 - 1 if d0 > 0.0 else 0
+    # rows of clear air (most of a cloud field's grid): a voxel whose rows and the previous plane's within one
+    # voxel are all clear only carries the previous plane's optical depth on
+    filled = np.zeros((n0, n1), dtype=np.uint8)
+    for k in prange(n0):
+        for j in range(n1):
+            for i in range(n2):
+                if density[k, j, i] != 0.0:
+                    filled[k, j] = 1
+                    break
     # the plane nearest the direction: half a voxel to the face (constant extinction beyond the last centre)
     for j in prange(n1):
         for i in range(n2):
@@ -197,6 +209,10 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
         k = first - step * m
         prev = k + step
         for j in prange(n1):
+            clear = True
+            for jj in range(max(j - 1, 0), min(j + 2, n1)):
+                if filled[k, jj] or filled[prev, jj]:
+                    clear = False
             q1 = j + o1
             f1 = 1.0
             if q1 > n1 - 0.5:
@@ -214,6 +230,8 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
                 here = scale * density[k, j, i]
                 if f < 1.0:
                     tau[k, j, i] = here * length * f
+                elif clear:
+                    tau[k, j, i] = _cubic_plane(tau, prev, q1, q2)
                 else:
                     i0, i1, fx = _axis(q2, n2)
                     tp = _cubic_plane(tau, prev, q1, q2)
