@@ -1033,11 +1033,13 @@ def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():
         assert abs(sum(r in first for r in band) - len(band) / 2) <= 2
 
 
-def test_a_forced_collision_has_the_flights_probability_and_distance_distribution():
+@pytest.mark.parametrize("rows", [256, 8])
+def test_a_forced_collision_has_the_flights_probability_and_distance_distribution(rows):
     """``scatter._forced_collision`` on a uniform box, a ray along x through it (optical depth 2): the
     probability that a flight collides is 1 - e^-2, and the distances it draws follow the flight's exponential
     distribution given a collision (Kolmogorov-Smirnov, 4,000 draws); a ray past the box collides with
-    probability 0. Across empty bricks it jumps, and no distance lands in them."""
+    probability 0. Across empty bricks it jumps, and no distance lands in them. The same with a step buffer of
+    8 rows, shorter than the flight's 52 steps: the collision is then found by marching on past the buffer."""
     from scipy import stats
 
     from cumuliform.render import scatter
@@ -1051,19 +1053,21 @@ def test_a_forced_collision_has_the_flights_probability_and_distance_distributio
     lo, hi = origin, np.array([400.0, 80.0, 80.0])
     occupied = float(np.trapezoid(np.interp(np.arange(0.0, 40.0, 0.001) + 0.0005 - 0.5, np.arange(40),
                                             density[4, 4]), dx=0.001)) * h * sigma
+    steps = np.empty((rows, 3))
     state = np.uint64(12345)
     draws = []
     for _ in range(4000):
         p, t, state = scatter._forced_collision(-5.0, 40.0, 40.0, 1.0, 0.0, 0.0, lo, hi, density, sigma, maj, clear,
-                                                scatter.MS_BRICK, origin, h, np.uint64(state))  # returned as a Python int
+                                                scatter.MS_BRICK, origin, h, steps, np.uint64(state))  # a Python int
         draws.append(t - 5.0)
     assert p == pytest.approx(1.0 - math.exp(-occupied), rel=5e-3)
     t = np.array(draws) / h  # voxels from the box's face
     assert not np.any((t > 13.0) & (t < 24.0))  # nothing inside the gap's empty bricks
+    assert (t > 24.0).mean() > 0.2  # and beyond it: past an 8-row buffer's steps
     # the optical depth reached at each distance, over the total, is uniform for the exact distribution
     depth_at = np.cumsum(np.interp(np.arange(0.0, 40.0, 0.01) + 0.005 - 0.5, np.arange(40), density[4, 4])) * 0.01
     reached = (1.0 - np.exp(-np.interp(t, np.arange(0.01, 40.01, 0.01), depth_at) * h * sigma)) / p
     assert stats.kstest(reached, "uniform").pvalue > 0.01
     miss, t_miss, _ = scatter._forced_collision(-5.0, 120.0, 40.0, 1.0, 0.0, 0.0, lo, hi, density, sigma, maj, clear,
-                                                scatter.MS_BRICK, origin, h, np.uint64(state))
+                                                scatter.MS_BRICK, origin, h, steps, np.uint64(state))
     assert miss == 0.0 and t_miss == -1.0

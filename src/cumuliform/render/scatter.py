@@ -13,7 +13,7 @@ Estimator, per camera path (backward from the camera, sun only):
   (one-sample MIS: the second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more
   second-order estimates are made from it. The camera ray's point in its pixels and these directions come from
   a quasi-random sequence per cell (``SEQUENCE_STEPS``), so that a cell's paths cover them evenly.
-* vertex 1: collision in the true medium; next-event estimation toward the sun with the true phase function and
+* vertex 1: (forced) collision in the true medium; next-event estimation toward the sun with the true phase function and
   the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
   higher ones). Scatters on with the true phase function.
 * vertices >= 2: a random walk in the delta-M-scaled medium: the forward lobe HG(g_f) is split into a fraction
@@ -23,8 +23,9 @@ Estimator, per camera path (backward from the camera, sun only):
   with the scaled phase function through ``exp(-f tau_sun)``. Higher orders forget part of the forward peak's
   detail; what the scaling buys is a phase function with a 3x lower peak, which is where an exact estimator's
   variance comes from.
-  The flight to vertex 2 is a forced collision (``FORCED_VERTEX``): it always ends in the cloud, its weight
-  times the probability that it collides, and the light of the share that leaves is added at once.
+  The flights to vertices 1 to 3 and the second-order splits' are forced collisions (``FORCED_FIRST``,
+  ``FORCED_LAST``): each always ends in the cloud, its weight times the probability that it collides, and the
+  light of the share that leaves is added at once.
   A weight window keeps the path weight times the light still to be found near ``1 / WINDOW``: Russian roulette
   below it, splitting above it (the copies wait on a small stack).
 
@@ -38,10 +39,10 @@ Free flights are delta tracking against per-brick majorants (``brick_majorant``)
 (``kernels.brick_clearance``); forced collisions march the extinction in steps of ``FORCED_STEP`` voxels,
 crossing the same empty bricks (``_forced_collision``); the sun's optical depth at a vertex is the march's
 (``kernels.sun_depth_at``). Every cell of every pass has its own random stream, seeded from (seed, pass, cell):
-the image does not depend on the thread count. The kernel returns one record per path; the renderer sums them per cell (with their squares, so that it
-can spend a second pass where the first one's paths disagree), with the second order alone and the weight
-window's importance at the second vertex, so that it can filter the second order apart from the diffuse rest and
-guide the rest's filter.
+the image does not depend on the thread count. The kernel returns one record per path; the renderer sums them
+per cell (with their squares, so that it can spend a second pass where the first one's paths disagree), with the
+second order alone and the weight window's importance at the second vertex, so that it can filter the second order
+apart from the diffuse rest and guide the rest's filter.
 
 Under the physical sky (``physical``) a path that leaves the grid after any vertex also brings the light it
 finds there (RGB): the sky view's radiance in its direction, or the lit ground's (``below``, the radiance under
@@ -110,16 +111,22 @@ then estimate the light per unit opacity, which the renderer multiplies by the m
 accuracy views (four seeds, with the third vertex's pooling) 4 tries took the error from 7.35 to 7.15 % (fig6
 toward the sun 14.29 -> 13.63 %), 16 no further (docs/rendering.md section 4.1)."""
 
-FORCED_VERTEX = 2
-"""The flight to this vertex (the third: out of the second-order vertex) is a forced collision
-(``_forced_collision``): it always ends in the cloud, its weight times the probability that it collides, and the
-light of the share that leaves is added at once. Out of a thin rim a free flight mostly leaves, and that lottery
-made the third order the noisiest part of the light toward the sun (its variance per path 141 times its squared
-mean on fig6's view, 81 with the collision forced). Four seeds, the nine accuracy views against the exact path
-tracer: 6.87 -> 6.74 % (docs/rendering.md section 4.1), the path tracer 3-5 % slower in fig5's frame. Forcing
-the flights to the second and fourth vertices too (and the second-order splits') took the views to 6.31 %, but
-each path then cost about a third more in fig5's frame; with 15 % fewer paths to pay for it, 6.58 % and still
-slower."""
+FORCED_FIRST = 1
+FORCED_LAST = 3
+"""The flights to vertices ``FORCED_FIRST`` to ``FORCED_LAST`` (the second to the fourth), and the second-order
+splits' flights, are forced collisions (``_forced_collision``): each always ends in the cloud, its weight times
+the probability that it collides, and the light of the share that leaves is added at once. Out of a thin rim a
+free flight mostly leaves, and that lottery made the light toward the sun the noisiest part of the image (the
+third order's variance per path 141 times its squared mean on fig6's view, 81 with its flight forced). Four
+seeds, the nine accuracy views against the exact path tracer: the third vertex's flight alone 6.87 -> 6.74 %
+(twelfth session); all four 6.58 -> 6.17 % (fig6 toward the sun 12.07 -> 11.07 %), the second and third only
+6.31 %, the third and fourth and the splits' 6.52 %, the splits' alone 6.43 % (docs/rendering.md section 4.1).
+The walks that go on at part of their weight out of thin cloud (``FORCED_FLOOR``) are both the gain and the
+cost: the path tracer about 15 % more CPU time in fig5's frame."""
+
+FORCED_STEPS = 256
+"""Rows (steps) of the per-thread buffer in which a forced flight's march keeps its steps, so that the collision
+is found in them without marching again; a longer flight marches on from the last row kept."""
 
 FORCED_FLOOR = 0.5
 """A forced flight whose collision probability p is below this goes on with probability p / FORCED_FLOOR, its
@@ -317,41 +324,52 @@ def _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clea
 
 
 @njit_inlined
-def _forced_collision(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, brick, origin, h, state):
+def _forced_collision(ox, oy, oz, dx, dy, dz, lo, hi, density, scale, maj, clear, brick, origin, h, steps, state):
     """(P, t, state): the probability P that a flight from o along d collides before it leaves the grid's box
     [lo, hi] (extinction ``scale`` x density, marched: ``_extinction_step``, up to ``FORCED_DEPTH``), and a
     collision distance t drawn from the flight's distribution given that it collides (t = -1 where P = 0).
-    Two marches: the first sums the optical depth, the second stops where the collision's cumulative
-    probability reaches a uniform share of P."""
+    One march: its steps (start, length, extinction) are kept in ``steps`` (rows, 3), where the collision is
+    then found; a flight with more steps than rows marches the rest again."""
     t0, t_end = box_interval(ox, oy, oz, dx, dy, dz, lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
     t0 = max(t0, 0.0)
+    rows = steps.shape[0]
     tau = 0.0
     t = t0
+    n = 0
     while tau <= FORCED_DEPTH:
         t, dt, sigma = _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clear, brick,
                                         origin, h)
         if dt <= 0.0:
             break
+        if n < rows:
+            steps[n, 0] = t
+            steps[n, 1] = dt
+            steps[n, 2] = sigma
+        n += 1
         tau += sigma * dt
         t += dt
     p = 1.0 - math.exp(-tau)
     if p <= 0.0:
         return 0.0, -1.0, state
     state, u = _uniform(state)
-    target = u * p
-    t = t0
+    target = -math.log(1.0 - u * p)  # the collision's optical depth along the flight
     tau = 0.0
-    reached = 0.0
-    while True:
+    dt = 0.0
+    for i in range(min(n, rows)):
+        t, dt, sigma = steps[i, 0], steps[i, 1], steps[i, 2]
+        if sigma > 0.0 and tau + sigma * dt >= target:
+            return p, t + min((target - tau) / sigma, dt), state
+        tau += sigma * dt
+    t += dt
+    if n <= rows:  # rounding left the target a hair beyond the last step
+        return p, max(t - 1e-6 * h, t0), state
+    while True:  # a flight of more steps than ``steps`` has rows: march on from the last one kept
         t, dt, sigma = _extinction_step(t, t_end, ox, oy, oz, dx, dy, dz, density, scale, maj, clear, brick,
                                         origin, h)
-        if dt <= 0.0:  # rounding left the target a hair beyond the last step
+        if dt <= 0.0:
             return p, max(t - 1e-6 * h, t0), state
-        through = math.exp(-tau)
-        here = through * (1.0 - math.exp(-sigma * dt))
-        if sigma > 0.0 and reached + here >= target:
-            return p, t + min(-math.log(max(1.0 - (target - reached) / through, 1e-12)) / sigma, dt), state
-        reached += here
+        if sigma > 0.0 and tau + sigma * dt >= target:
+            return p, t + min((target - tau) / sigma, dt), state
         tau += sigma * dt
         t += dt
 
@@ -445,7 +463,7 @@ def _importance(f, ts):
 @njit_inlined
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
              sp, sun_occ, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s,
-             physical, skyview, geo, below, has_ground, ground_far, stack, rec, seq):
+             physical, skyview, geo, below, has_ground, ground_far, stack, steps, rec, seq):
     """The state after one camera ray's path, whose record (``PATH_FIELDS``: the multiply scattered sun radiance
     per unit irradiance, its second order, the sky's r, g, b when ``physical``, ...) it writes into ``rec`` (see
     the module docstring). ``stack`` (rows >= 1, 8) holds the split copies waiting to be walked; ``seq``
@@ -477,9 +495,9 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             depth = int(stack[waiting, 7])
         scaled = depth >= DELTA_M_FROM
         k = f if scaled else 1.0
-        if depth == FORCED_VERTEX:
+        if FORCED_FIRST <= depth <= FORCED_LAST:
             p, t, state = _forced_collision(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, clear, brick,
-                                            origin, h, state)
+                                            origin, h, steps, state)
             if physical and 0.0 < p < 1.0:  # the share of the flight that leaves brings its light now
                 er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
                                               ground_far)
@@ -487,6 +505,10 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                 sky_r += leaving * er
                 sky_g += leaving * eg
                 sky_b += leaving * eb
+                if depth >= 3:
+                    rec[PATH_TAIL_SKY] += leaving * er
+                    rec[PATH_TAIL_SKY + 1] += leaving * eg
+                    rec[PATH_TAIL_SKY + 2] += leaving * eb
             if 0.0 < p < FORCED_FLOOR:  # Russian roulette: a faint flight goes on with probability p / FLOOR
                 state, survive = _uniform(state)
                 if survive * FORCED_FLOOR >= p:
@@ -523,12 +545,12 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             for split in range(SECOND_ORDER_SPLITS):
                 ex, ey, ez, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq,
                                                SEQUENCE_DIRECTIONS + 4 * (split + 1))
-                t2, state = _free_flight(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, 1.0, brick,
-                                         origin, h, state)
+                m2, t2, state = _forced_collision(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, brick,
+                                                  origin, h, steps, state)
                 if t2 >= 0.0:
                     ts = _sun_depth(ox + t2 * ex, oy + t2 * ey, oz + t2 * ez, tau_p, perm, iperm, sp, sun_occ,
                                     density, scale, origin, h)
-                    e = share * weight * w * albedo * _sun_transmittance(1, f, ts) * _phase(
+                    e = m2 * share * weight * w * albedo * _sun_transmittance(1, f, ts) * _phase(
                         ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
                     radiance += e
                     second += e
@@ -619,6 +641,7 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
     for t in prange(rows):
         r = (t * stride) % rows  # each thread's share spread over the image (``kernels.spread_stride``)
         stack = np.empty((STACK, 8))
+        steps = np.empty((FORCED_STEPS, 3))
         u = np.empty(SEQUENCE_DIMS)
         shift = np.empty(SEQUENCE_DIMS)
         for q in range(cols):
@@ -651,5 +674,5 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
                     state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density,
                                      scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ,
                                      sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s,
-                                     back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, rec,
-                                     u)
+                                     back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, steps,
+                                     rec, u)
