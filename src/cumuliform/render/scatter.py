@@ -13,9 +13,9 @@ Estimator, per camera path (backward from the camera, sun only):
   (one-sample MIS: the second order is the product of the two lobes), and ``SECOND_ORDER_SPLITS`` more
   second-order estimates are made from it. The camera ray's point in its pixels and these directions come from
   a quasi-random sequence per cell (``SEQUENCE_STEPS``), so that a cell's paths cover them evenly.
-* vertex 1: (forced) collision in the true medium; next-event estimation toward the sun with the true phase function and
-  the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward peak of the
-  higher ones). Scatters on with the true phase function.
+* vertex 1: (forced) collision in the true medium; next-event estimation toward the sun with the true phase
+  function and the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward
+  peak of the higher ones). Scatters on with the true phase function.
 * vertices >= 2: a random walk in the delta-M-scaled medium: the forward lobe HG(g_f) is split into a fraction
   ``c g_f^2`` of unscattered light and a lobe HG((g_f - c g_f^2) / (1 - c g_f^2)) (Wiscombe's delta-M, applied to
   the forward lobe only and to a share ``c = DELTA_FRACTION`` of its peak), so extinction becomes ``f sigma_t``
@@ -461,6 +461,19 @@ def _importance(f, ts):
 
 
 @njit_inlined
+def _escaping_light(w, depth, rec, ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground, ground_far):
+    """(r, g, b): the light that weight ``w`` of a path leaving the grid at ``o`` along ``d`` after vertex
+    ``depth - 1`` brings (``_escape_radiance``); from ``depth`` 3 on, beyond the third vertex, it is also the
+    tail's, added to ``rec``'s ``PATH_TAIL_SKY``."""
+    er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground, ground_far)
+    if depth >= 3:
+        rec[PATH_TAIL_SKY] += w * er
+        rec[PATH_TAIL_SKY + 1] += w * eg
+        rec[PATH_TAIL_SKY + 2] += w * eb
+    return w * er, w * eg, w * eb
+
+
+@njit_inlined
 def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm,
              sp, sun_occ, sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s, back_weight_s,
              physical, skyview, geo, below, has_ground, ground_far, stack, steps, rec, seq):
@@ -499,16 +512,11 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             p, t, state = _forced_collision(ox, oy, oz, dx, dy, dz, lo, hi, density, scale * k, maj, clear, brick,
                                             origin, h, steps, state)
             if physical and 0.0 < p < 1.0:  # the share of the flight that leaves brings its light now
-                er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
-                                              ground_far)
-                leaving = weight * (1.0 - p)
-                sky_r += leaving * er
-                sky_g += leaving * eg
-                sky_b += leaving * eb
-                if depth >= 3:
-                    rec[PATH_TAIL_SKY] += leaving * er
-                    rec[PATH_TAIL_SKY + 1] += leaving * eg
-                    rec[PATH_TAIL_SKY + 2] += leaving * eb
+                er, eg, eb = _escaping_light(weight * (1.0 - p), depth, rec, ox, oy, oz, dx, dy, dz, skyview, geo,
+                                             below, origin, h, has_ground, ground_far)
+                sky_r += er
+                sky_g += eg
+                sky_b += eb
             if 0.0 < p < FORCED_FLOOR:  # Russian roulette: a faint flight goes on with probability p / FLOOR
                 state, survive = _uniform(state)
                 if survive * FORCED_FLOOR >= p:
@@ -522,15 +530,11 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                                     h, state)
         if t < 0.0:  # the path leaves the grid
             if physical and depth >= 1:
-                er, eg, eb = _escape_radiance(ox, oy, oz, dx, dy, dz, skyview, geo, below, origin, h, has_ground,
-                                              ground_far)
-                sky_r += weight * er
-                sky_g += weight * eg
-                sky_b += weight * eb
-                if depth >= 3:  # beyond the third vertex
-                    rec[PATH_TAIL_SKY] += weight * er
-                    rec[PATH_TAIL_SKY + 1] += weight * eg
-                    rec[PATH_TAIL_SKY + 2] += weight * eb
+                er, eg, eb = _escaping_light(weight, depth, rec, ox, oy, oz, dx, dy, dz, skyview, geo, below, origin,
+                                             h, has_ground, ground_far)
+                sky_r += er
+                sky_g += eg
+                sky_b += eb
             weight = 0.0
             continue
         ox += t * dx
