@@ -821,7 +821,9 @@ def test_delta_m_walk_keeps_the_shadowed_body_of_a_dense_cloud_dark():
     multiple scattering on the shadowed half of its pixels within 8 % of the exact estimator's. The scaled walk
     truncates the forward peak, through which the light leaving the dark side toward the camera scattered last:
     with half of the peak taken out the body was 12.1 +- 0.8 % too bright here (16 seeds), with 0.35 of it
-    2.6 +- 1.1 %. Eight seeds, because the scaled walk's estimate of the body moves by 4 % from seed to seed."""
+    2.6 +- 1.1 %; with the forced flights 7.6 +- 1.5 %, and with the second vertex's directions drawn around the
+    sun too (``scatter.MIS_LAST``) 4.7 +- 1.7 % (16 seeds against 10 of the exact estimator). Eight seeds
+    against four, because the estimates of the body move by 4 % from seed to seed."""
     d = blobs(shape=(40, 24, 24), centres=((0.5, 0.5, 0.5, 0.4, 1e-2),))
     grid = Grid((0, 0, 600), 20.0, d.shape)
     camera = Camera.view(grid, "side", 32, 32, density=d, fov_deg=30.0)
@@ -835,7 +837,7 @@ def test_delta_m_walk_keeps_the_shadowed_body_of_a_dense_cloud_dark():
         return sum(render(d, grid, camera, sun, settings=base.replace(seed=s, **settings)) - single
                    for s in seeds).mean(axis=2) / len(seeds)
 
-    scaled, exact = multiple(range(1, 9)), multiple(range(1, 3), ms_delta_m=False, ms_samples=2048)
+    scaled, exact = multiple(range(1, 9)), multiple(range(1, 5), ms_delta_m=False, ms_samples=2048)
     assert scaled[body].mean() / exact[body].mean() == pytest.approx(1.0, abs=0.08)
     assert scaled[lit > 0].mean() / exact[lit > 0].mean() == pytest.approx(1.0, abs=0.03)
 
@@ -869,7 +871,8 @@ def test_mis_directions_estimate_the_second_order_phase_product():
                 for j in range(SEQUENCE_DIMS):
                     state, u[j] = _uniform(state)
             for first in range(SEQUENCE_DIRECTIONS, SEQUENCE_DIMS, 4):  # the path's own direction and each split's
-                ex, ey, ez, weight = _mis_direction(d[0], d[1], d[2], s[0], s[1], s[2], gf, gb, w, u, first)
+                ex, ey, ez, weight = _mis_direction(d[0], d[1], d[2], s[0], s[1], s[2], gf, gb, w, u[first],
+                                                    u[first + 1], u[first + 2], u[first + 3])
                 total += weight * _phase(ex * s[0] + ey * s[1] + ez * s[2], gf, gb, w)
                 worst = max(worst, weight)
         return total / (n * ((SEQUENCE_DIMS - SEQUENCE_DIRECTIONS) // 4)), worst

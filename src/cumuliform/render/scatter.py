@@ -15,7 +15,8 @@ Estimator, per camera path (backward from the camera, sun only):
   a quasi-random sequence per cell (``SEQUENCE_STEPS``), so that a cell's paths cover them evenly.
 * vertex 1: (forced) collision in the true medium; next-event estimation toward the sun with the true phase
   function and the delta-M-scaled transmittance ``exp(-f tau_sun)`` (the exact second order plus the forward
-  peak of the higher ones). Scatters on with the true phase function.
+  peak of the higher ones). Scatters on with the true phase function, around the path or around the sun as out
+  of vertex 0 (``MIS_LAST``), so that the third order too is the product of the two lobes.
 * vertices >= 2: a random walk in the delta-M-scaled medium: the forward lobe HG(g_f) is split into a fraction
   ``c g_f^2`` of unscattered light and a lobe HG((g_f - c g_f^2) / (1 - c g_f^2)) (Wiscombe's delta-M, applied to
   the forward lobe only and to a share ``c = DELTA_FRACTION`` of its peak), so extinction becomes ``f sigma_t``
@@ -80,6 +81,16 @@ VIEW_LOBE_SHARE = 0.7
 0.7 was 0.05-0.7 points better than 0.5 on every one of the nine accuracy views (fig6 toward the sun 20.5 ->
 19.8 %); 0.3 was worse on six, 0.85 worse from below (docs/rendering.md section 4.1)."""
 
+MIS_LAST = 1
+"""The directions out of the vertices up to this one (0: the first collision) are drawn around the path or around
+the sun (``_mis_direction``); later ones from the phase function alone. Out of the second vertex it makes the
+third order's sun term the product of the two lobes too. Four seeds, the nine accuracy views against the exact
+path tracer: 6.17 % (0) -> 6.10 % (1: fig6 toward the sun 11.07 -> 10.87 %, the primitive toward the sun 6.81 ->
+6.54 %, no view more than 0.1 points worse) at no measurable cost; 2 (the scaled walk's first direction, its
+splits too) took fig6 toward the sun to 10.44 % but the side views and fig6 from below 0.2-0.4 points worse
+(6.18 %), with the sun lobe taken 0.15 of the time there 6.15 % (docs/rendering.md section 4.1). It stays before
+the scaled walk (``DELTA_M_FROM``), whose phase function differs."""
+
 SECOND_ORDER_SPLITS = 1
 """Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
 second-order variance for 10-25 % more time)."""
@@ -137,6 +148,8 @@ FORCED_STEP = 0.5
 
 FORCED_DEPTH = 7.0
 """Optical depth at which that march stops: what lies beyond (e^-7 of the light) is left out."""
+
+assert MIS_LAST < DELTA_M_FROM
 
 SEQUENCE_DIRECTIONS = 2
 """Where the directions' uniforms start in each point of a cell's quasi-random sequence: the first two are the
@@ -426,17 +439,15 @@ def _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state):
 
 
 @njit(cache=True, fastmath=True, inline="always")
-def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, u, first):
-    """(ex, ey, ez, w): a direction out of a vertex reached along d for the uniforms ``u[first:first + 4]``,
-    drawn from the phase function around d with probability VIEW_LOBE_SHARE, else from the phase function around
-    the sun's direction s (one-sample MIS, balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 1 /
-    VIEW_LOBE_SHARE, and ``phase(s.e)`` is the second order's phase factor at the next vertex."""
-    if u[first] < VIEW_LOBE_SHARE:
-        ex, ey, ez = _phase_direction_at(dx, dy, dz, g_forward, g_back, back_weight, u[first + 1], u[first + 2],
-                                         u[first + 3])
+def _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, u0, u1, u2, u3):
+    """(ex, ey, ez, w): a direction out of a vertex reached along d for the uniforms u0 .. u3, drawn from the
+    phase function around d with probability VIEW_LOBE_SHARE, else from the phase function around the sun's
+    direction s (one-sample MIS, balance heuristic); ``w`` = phase(d.e) / pdf(e) <= 1 / VIEW_LOBE_SHARE, and
+    ``phase(s.e)`` is the sun's phase factor at the next vertex."""
+    if u0 < VIEW_LOBE_SHARE:
+        ex, ey, ez = _phase_direction_at(dx, dy, dz, g_forward, g_back, back_weight, u1, u2, u3)
     else:
-        ex, ey, ez = _phase_direction_at(sx, sy, sz, g_forward, g_back, back_weight, u[first + 1], u[first + 2],
-                                         u[first + 3])
+        ex, ey, ez = _phase_direction_at(sx, sy, sz, g_forward, g_back, back_weight, u1, u2, u3)
     pa = _phase(ex * dx + ey * dy + ez * dz, g_forward, g_back, back_weight)
     pb = _phase(ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
     return ex, ey, ez, pa / (VIEW_LOBE_SHARE * pa + (1.0 - VIEW_LOBE_SHARE) * pb)
@@ -547,8 +558,9 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
             # the second order, estimated SECOND_ORDER_SPLITS more times from this vertex: its variance (the
             # phase function's forward peak, where the next vertex falls) dominates views toward the sun
             for split in range(SECOND_ORDER_SPLITS):
-                ex, ey, ez, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq,
-                                               SEQUENCE_DIRECTIONS + 4 * (split + 1))
+                j = SEQUENCE_DIRECTIONS + 4 * (split + 1)
+                ex, ey, ez, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq[j],
+                                               seq[j + 1], seq[j + 2], seq[j + 3])
                 m2, t2, state = _forced_collision(ox, oy, oz, ex, ey, ez, lo, hi, density, scale, maj, clear, brick,
                                                   origin, h, steps, state)
                 if t2 >= 0.0:
@@ -558,8 +570,9 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                         ex * sx + ey * sy + ez * sz, g_forward, g_back, back_weight)
                     radiance += e
                     second += e
-            dx, dy, dz, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq,
-                                           SEQUENCE_DIRECTIONS)
+            j = SEQUENCE_DIRECTIONS
+            dx, dy, dz, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, seq[j],
+                                           seq[j + 1], seq[j + 2], seq[j + 3])
             weight *= w
             depth = 1
             continue
@@ -608,7 +621,14 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
                     stack[waiting, 6] = weight
                     stack[waiting, 7] = depth + 1
                     waiting += 1
-        if scaled:
+        if depth <= MIS_LAST:  # around the path or around the sun, as out of the first vertex
+            state, u0 = _uniform(state)
+            state, u1 = _uniform(state)
+            state, u2 = _uniform(state)
+            state, u3 = _uniform(state)
+            dx, dy, dz, w = _mis_direction(dx, dy, dz, sx, sy, sz, g_forward, g_back, back_weight, u0, u1, u2, u3)
+            weight *= w
+        elif scaled:
             dx, dy, dz, state = _phase_direction(dx, dy, dz, g_forward_s, g_back, back_weight_s, state)
         else:
             dx, dy, dz, state = _phase_direction(dx, dy, dz, g_forward, g_back, back_weight, state)
