@@ -933,6 +933,70 @@ def test_the_filter_smooths_noise_but_keeps_a_rim_beyond_the_noise():
     np.testing.assert_allclose(kept[:, 0], 1.0, rtol=1e-3)
 
 
+def test_the_filters_hat_value_is_its_fits_derivative_by_the_cells_own_value():
+    """``_local_fits``' hat value (what Stein's risk estimate charges a fit for following its own cell's noise) is
+    the derivative of each cell's fit by its own value, as a finite difference of the fit measures it, with both
+    regressors (guide and opacity) varying; a cell alone in its window (no neighbour with opacity) fits itself."""
+    from cumuliform.render.renderer import _local_fits
+
+    rng = np.random.default_rng(8)
+    rows, cols = 10, 11
+    alpha = rng.uniform(0.2, 1.0, (rows, cols))
+    alpha[:, -3:-1] = 0.0
+    guide = rng.normal(0.0, 0.5, (rows, cols))
+    values = 1.0 + 0.3 * guide + rng.normal(0.0, 0.02, (rows, cols))
+    noise = np.full((rows, cols), 1e-2)
+    (fit,), hat = _local_fits([values], alpha, guide, 1.5, values, noise)
+    checked = 0
+    for r, c in ((2, 3), (5, 5), (7, 1), (4, 7), (0, 0), (5, cols - 1)):
+        bumped = values.copy()
+        bumped[r, c] += 1e-2  # the weights depend on ``value``, held fixed, not on the fitted values
+        (moved,), _ = _local_fits([bumped], alpha, guide, 1.5, values, noise)
+        if not (values.min() < fit[r, c] < values.max()):
+            continue  # a clipped fit does not move
+        assert (moved[r, c] - fit[r, c]) / 1e-2 == pytest.approx(hat[r, c], rel=1e-3, abs=1e-4)
+        checked += 1
+    assert checked >= 4
+    assert 0.0 < hat[alpha > 0].min() and hat[alpha > 0].max() < 1.0
+    lone = np.zeros((5, 5))
+    lone[2, 2] = 1.0
+    (alone,), lone_hat = _local_fits([3.0 * lone], lone, np.zeros((5, 5)), 1.5, 3.0 * lone, noise[:5, :5])
+    assert alone[2, 2] == pytest.approx(3.0) and lone_hat[2, 2] == pytest.approx(1.0)
+
+
+def test_stein_risk_chooses_the_narrow_fit_on_a_steep_rim_and_the_wide_one_in_smooth_light():
+    """``_sure_choice`` between the rest's fits (``MS_FILTER_REST_SIGMAS``): on noisy cells whose light doubles from
+    one cell to the next across a 3-cell rim (as toward the sun) and is flat elsewhere, it takes the narrow fit on
+    the rim and the wide one in the flat part (mostly: there the two differ by their noise only), so that its error
+    against the truth is the narrow fit's on the rim and less than the narrow fit's in the flat part."""
+    from cumuliform.render.renderer import MS_FILTER_REST_SIGMAS, _local_fits, _sure_choice
+
+    rows, cols = 24, 30
+    truth = np.ones((rows, cols))
+    truth[:, 12:15] = (2.0, 4.0, 8.0)  # the rim
+    truth[:, 15:] = 0.5
+    alpha = np.ones((rows, cols))
+    guide = np.zeros((rows, cols))  # a guide that says nothing of the rim
+    noise = (0.15 * truth) ** 2
+    flat = np.zeros((rows, cols), dtype=bool)
+    flat[:, :7] = flat[:, 21:] = True  # beyond the rim's reach through the fits' windows and the risk's sums
+    errors, flat_errors = {}, {}
+    rim_narrow, flat_wide = [], []
+    for seed in range(6):
+        values = truth + np.sqrt(noise) * np.random.default_rng(seed).standard_normal((rows, cols))
+        fits = [_local_fits([values], alpha, guide, 1.5 * s, values, noise, kappa=1e6) for s in MS_FILTER_REST_SIGMAS]
+        (chosen,) = _sure_choice(fits, [1.0], values, noise)
+        for name, image in (("wide", fits[0][0][0]), ("narrow", fits[1][0][0]), ("chosen", chosen)):
+            errors[name] = errors.get(name, 0.0) + float(((image - truth) ** 2).sum())
+            flat_errors[name] = flat_errors.get(name, 0.0) + float(((image - truth) ** 2)[flat].sum())
+        narrow = np.isclose(chosen, fits[1][0][0]) & ~np.isclose(chosen, fits[0][0][0])
+        rim_narrow.append(narrow[:, 12:15].mean())
+        flat_wide.append(1.0 - narrow[flat].mean())
+    assert np.mean(rim_narrow) > 0.9 and np.mean(flat_wide) > 0.65, (rim_narrow, flat_wide)
+    assert errors["chosen"] < min(0.75 * errors["wide"], errors["narrow"]), errors
+    assert flat_errors["chosen"] < 0.85 * flat_errors["narrow"], flat_errors
+
+
 def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data():
     """The filter fits a line against the guide (the log of the march's radiance): light per unit opacity that is
     linear in the guide comes out as it went in, where a weighted mean of the same window, whose weights lean
@@ -992,13 +1056,13 @@ def test_the_filter_gets_the_second_order_apart_and_a_guide_to_the_diffuse_light
     import cumuliform.render.renderer as renderer
 
     calls = []
-    original = renderer._local_linear
+    original = renderer._local_fits
 
     def spy(channels, alpha, guide, *args, **kwargs):
         calls.append(([np.array(c) for c in channels], np.array(guide)))
         return original(channels, alpha, guide, *args, **kwargs)
 
-    monkeypatch.setattr(renderer, "_local_linear", spy)
+    monkeypatch.setattr(renderer, "_local_fits", spy)
     d = blobs(centres=((0.5, 0.5, 0.5, 0.35, 1e-3),))
     grid = Grid((0, 0, 600), 20.0, d.shape)
     camera = Camera.view(grid, "side", 32, 24, density=d)
@@ -1006,7 +1070,8 @@ def test_the_filter_gets_the_second_order_apart_and_a_guide_to_the_diffuse_light
     def parts(density, sun):
         calls.clear()
         render(density, grid, camera, sun, settings=RenderSettings(antialias=False, ms_samples=64))
-        ((second,), _), (rest, guide) = calls
+        ((second,), _), (rest, guide), *narrower = calls  # the rest fitted at each of MS_FILTER_REST_SIGMAS
+        assert len(narrower) == len(renderer.MS_FILTER_REST_SIGMAS) - 1
         return float(second.sum() / (second.sum() + rest[0].sum())), guide
 
     assert parts(0.01 * d, Sun())[0] > 0.8

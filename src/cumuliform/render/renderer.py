@@ -94,6 +94,20 @@ of its 3 x 3 neighbours' (a few paths say little about their spread). Pooled eve
 (hundreds of paths each) took their noisier neighbours' noise and mixed with them: four seeds, the nine accuracy
 views, 6.92 -> 6.87 % (fig6 toward the sun 13.01 -> 12.78 %)."""
 
+MS_FILTER_REST_SIGMAS = (1.0, 2.0 / 3.0)
+"""The rest's spatial sigmas, as shares of ``ms_filter``: each cell takes the fit whose estimated error is least
+(``_sure_choice``). Toward the sun the light is all rims one to four cells thick, where the light per unit
+opacity doubles from one cell to the next; there the one wide fit took away about as much noise as it added
+blur (fig6 toward the sun over eight seeds: the mean image 8.0 % from the exact path tracer's filtered, 4.4 %
+unfiltered, each seed 10.8 % and 11.4 %). Eight seeds, the nine accuracy views: 6.19 % with the wide one alone,
+6.09 % choosing between 1.5 and 1 cells (every view as good or better; fig6 toward the sun 10.83 -> 10.55 %), 6.14
+% among 1.5, 1 and 0.75; the narrow one alone (1 cell) 6.13 % (docs/rendering.md section 4.1)."""
+
+MS_FILTER_SURE_RADIUS = 3
+"""Radius (cells) of the neighbourhood over which ``_sure_choice`` sums each fit's error terms (eight seeds, the
+nine views: 6.11 % over 5 x 5, 6.09 % over 7 x 7; with 0.75 cells for the narrow fit, 6.23 % over 3 x 3 and
+6.17 % over 5 x 5)."""
+
 MS_FILTER_IMPORTANCE_FLOOR = 1e-4
 """Least importance in the rest's guide (cells no path's second vertex reached, 0 there)."""
 MS_FILTER_OPACITY_RIDGE = 0.005
@@ -161,8 +175,9 @@ class RenderSettings:
     reference)."""
     ms_filter: float = 1.5
     """``"path"``: standard deviation (cells) of the spatial weight of the filter that smooths the multiple
-    scattering per unit opacity from the third order on; the second order's is ``MS_FILTER_SECOND`` of it (local
-    planes against a guide and the opacity, ``_local_linear``; 0: none; 0..8)."""
+    scattering per unit opacity from the third order on (where it is wide: ``MS_FILTER_REST_SIGMAS``); the second
+    order's is ``MS_FILTER_SECOND`` of it (local planes against a guide and the opacity, ``_local_fits``; 0: none;
+    0..8)."""
     octaves: int = 8
     """N of the octave sum (1..16); 1 is single scattering. With a = b = 1/2 the sum falls off like 1/tau_sun up to
     tau_sun ~ 2^(N-1), as diffuse light does in a thick cloud: 8 octaves light cloud interiors and bases down to
@@ -623,9 +638,10 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
                  has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
     of n x n pixels (the paths' light per unit opacity, their tails pooled by ``_pool_third_vertex``), smoothed by
-    local planes against a guide and the opacity (``_local_linear``:
+    local planes against a guide and the opacity (``_local_fits``:
     the second order against the march's noise-free radiance per unit opacity, the rest against the weight
-    window's importance at the paths' second vertices), then per pixel its opacity times the bilinear
+    window's importance at the paths' second vertices, each cell taking the rest's wide or narrow fit by Stein's
+    risk estimate, ``_sure_choice``), then per pixel its opacity times the bilinear
     interpolation of the cells' radiance per unit opacity (so the light keeps the silhouette of the
     full-resolution march). Under the physical sky also the multiply scattered sky and ground light (height,
     width, 3), filtered with the rest; else None."""
@@ -692,11 +708,11 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         # the second order and the rest apart, each with its value per unit opacity and the variance of its
         # estimate (its own, or over 3 x 3 cells where it has few paths: MS_FILTER_OWN_NOISE_PATHS)
         count = n[..., 0].astype(np.float64)
-        occupied_cells = np.maximum(_box3((pilot_n > 0).astype(np.float64)), 1.0)
+        occupied_cells = np.maximum(_box((pilot_n > 0).astype(np.float64)), 1.0)
 
         def moments(mean: np.ndarray, squares: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             noise = np.maximum(squares / count - mean**2, 0.0) / count
-            return mean, np.where(count >= MS_FILTER_OWN_NOISE_PATHS, noise, _box3(noise) / occupied_cells)
+            return mean, np.where(count >= MS_FILTER_OWN_NOISE_PATHS, noise, _box(noise) / occupied_cells)
 
         mean = _path_moments(total, count, sun_weight)[0]
         second_mean = sun_weight * total[..., 5] / count
@@ -704,10 +720,14 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         second_filtered = _local_linear([second], cell_alpha, guide, MS_FILTER_SECOND * settings.ms_filter,
                                         *moments(second_mean, total[..., 6]))
         importance = total[..., 8] / np.maximum(total[..., 9], 1.0)
-        rest = _local_linear([ms - second] + channels[1:], cell_alpha,
-                             np.log(np.maximum(importance, MS_FILTER_IMPORTANCE_FLOOR)), settings.ms_filter,
-                             *moments(mean - second_mean, total[..., 7]), kappa=MS_FILTER_REST_KAPPA,
-                             guide_range=MS_FILTER_REST_RANGE, ridge=MS_FILTER_REST_RIDGE, ranged=importance)
+        rest_value, rest_noise = moments(mean - second_mean, total[..., 7])
+        rest = _sure_choice([_local_fits([ms - second] + channels[1:], cell_alpha,
+                                         np.log(np.maximum(importance, MS_FILTER_IMPORTANCE_FLOOR)),
+                                         sigma * settings.ms_filter, rest_value, rest_noise,
+                                         kappa=MS_FILTER_REST_KAPPA, guide_range=MS_FILTER_REST_RANGE,
+                                         ridge=MS_FILTER_REST_RIDGE, ranged=importance)
+                             for sigma in MS_FILTER_REST_SIGMAS],
+                            [sun_weight] + [1.0 / 3.0] * (len(channels) - 1), rest_value, rest_noise)
         per_alpha = [second_filtered[0] + rest[0]] + rest[1:]
     else:
         per_alpha = channels
@@ -854,7 +874,7 @@ def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_w
     occupied = pilot_n > 0
     n = np.maximum(pilot_n, 1).astype(np.float64)
     var = _path_moments(pilot, n, sun_weight)[1] * occupied
-    pooled = _box3(var * n) / np.maximum(_box3(n * occupied), 1.0)
+    pooled = _box(var * n) / np.maximum(_box(n * occupied), 1.0)
     weight = pooled ** (0.5 * ADAPTIVE_EXPONENT) * occupied  # the deviation to the power ADAPTIVE_EXPONENT
     if not weight.any():
         share = occupied.astype(np.float64)
@@ -871,22 +891,31 @@ def _path_moments(sums: np.ndarray, count: np.ndarray, sun_weight: float) -> tup
     return mean, np.maximum(sums[..., 4] / count - mean**2, 0.0)
 
 
-def _box3(a: np.ndarray) -> np.ndarray:
-    """Sum over each cell's 3 x 3 neighbourhood (zero outside)."""
-    p = np.pad(a, 1)
+def _box(a: np.ndarray, radius: int = 1) -> np.ndarray:
+    """Sum over each cell's (2 radius + 1)^2 neighbourhood (zero outside)."""
+    p = np.pad(a, radius)
     rows, cols = a.shape
-    return sum(p[1 + dy:1 + dy + rows, 1 + dx:1 + dx + cols] for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+    span = range(-radius, radius + 1)
+    return sum(p[radius + dy:radius + dy + rows, radius + dx:radius + dx + cols] for dy in span for dx in span)
 
 
 def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
                   value: np.ndarray, noise: np.ndarray, kappa: float = MS_FILTER_KAPPA,
                   guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE,
                   ranged: np.ndarray | None = None) -> list[np.ndarray]:
-    """Each channel (multiple scattering per unit opacity), smoothed: per cell, the weighted least-squares plane
-    of its window's values per unit opacity against the guide (a log: of the march's radiance per unit opacity
-    for the second order, of the weight window's importance for the rest) and the opacity, read at the cell's own
-    guide and opacity and kept within the values it combined (no extrapolation past them: at a silhouette the
-    plane would reach beyond its data). Each slope has a ridge (``ridge``, MS_FILTER_OPACITY_RIDGE); the guide's
+    """``_local_fits``'s channels."""
+    return _local_fits(channels, alpha, guide, sigma, value, noise, kappa, guide_range, ridge, ranged)[0]
+
+
+def _local_fits(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
+                value: np.ndarray, noise: np.ndarray, kappa: float = MS_FILTER_KAPPA,
+                guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE,
+                ranged: np.ndarray | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+    """(channels, hat value). Each channel (multiple scattering per unit opacity), smoothed: per cell, the weighted
+    least-squares plane of its window's values per unit opacity against the guide (a log: of the march's radiance
+    per unit opacity for the second order, of the weight window's importance for the rest) and the opacity, read
+    at the cell's own guide and opacity and kept within the values it combined (no extrapolation past them: at a
+    silhouette the plane would reach beyond its data). Each slope has a ridge (``ridge``, MS_FILTER_OPACITY_RIDGE); the guide's
     is also shrunk by the cell's leverage, the squared offset of its own guide from the window's mean (the
     opacity's is not: a silhouette's outermost cell has neighbours on one side only, and the shrink left it 6 %
     dark on a linear ramp). The window has radius round(1.5 sigma) cells; a neighbour q of p weighs
@@ -897,7 +926,8 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     mean blurs, so the mean needed a narrow window (sigma 1); the fit takes a wider one (1.5) for less noise; the
     opacity regressor keeps the silhouettes' rims sharp (docs/rendering.md section 4.1). Clear cells next to the
     cloud get their neighbours' value (the bilinear upsampling reads them); 0 where no cell in the window has
-    opacity."""
+    opacity. The hat value is each cell's fit's derivative by its own value (the hat matrix's diagonal, the same
+    for every channel, the clipping left out), which Stein's unbiased risk estimate needs (``_sure_choice``)."""
     r = max(1, int(round(1.5 * sigma)))
     rows, cols = alpha.shape
     a = np.asarray(alpha, dtype=np.float64)
@@ -919,6 +949,8 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
             if dy or dx:
                 w = w * np.exp(-0.5 * (pv[window] - value) ** 2
                                / (kappa**2 * (pn[window] + noise) + 1e-30))
+            else:
+                own = w
             dg = px[window] - x
             do = pa[window] - a
             s_w += w
@@ -942,6 +974,11 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
     c_oo = np.maximum(s_oo / total - mean_o**2, 0.0) + MS_FILTER_OPACITY_RIDGE
     c_go = s_go / total - mean_g * mean_o
     det = c_gg * c_oo - c_go**2
+    # the hat value: the cell's own value enters the mean with weight q and the slopes' covariances through it
+    q = own / total
+    d_slope_g = q * (c_go * mean_o - c_oo * mean_g) / det
+    d_slope_o = q * (c_go * mean_g - c_gg * mean_o) / det
+    hat = np.where(s_w > 1e-9, q - d_slope_g * mean_g - d_slope_o * mean_o, 1.0)
     out = []
     for c, py in enumerate(pys):
         mean_y = s_y[c] / total
@@ -955,7 +992,22 @@ def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarr
             hi = np.where(counts, np.maximum(hi, py[window]), hi)
         fit = np.clip(mean_y - slope_g * mean_g - slope_o * mean_o, np.minimum(lo, hi), hi)
         out.append(np.where(s_w > 1e-9, fit, 0.0).astype(np.float32))
-    return out
+    return out, hat
+
+
+def _sure_choice(candidates: list[tuple[list[np.ndarray], np.ndarray]], shares: list[float], value: np.ndarray,
+                 noise: np.ndarray) -> list[np.ndarray]:
+    """Per cell, the channels of the candidate fit (``_local_fits``' (channels, hat value), of the same cells'
+    values) whose Stein's unbiased estimate of the squared error is least (SURE-based filter selection, Li, Wu
+    and Chuang 2012): for the fit F of ``value`` (the channels' sum with weights ``shares``) with hat value h,
+    (F - value)^2 + 2 noise h - noise, summed over the cell's ``MS_FILTER_SURE_RADIUS`` neighbourhood (one
+    cell's estimate is as noisy as the cell)."""
+    risks = []
+    for channels, hat in candidates:
+        fit = sum(share * c.astype(np.float64) for share, c in zip(shares, channels))
+        risks.append(_box((fit - value) ** 2 + 2.0 * noise * hat - noise, MS_FILTER_SURE_RADIUS))
+    best = np.argmin(np.stack(risks), axis=0)
+    return [np.choose(best, [channels[c] for channels, _ in candidates]) for c in range(len(shares))]
 
 
 def _bilinear_rows_cols(a: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
