@@ -86,10 +86,11 @@ MIS_LAST = 1
 the sun (``_mis_direction``); later ones from the phase function alone. Out of the second vertex it makes the
 third order's sun term the product of the two lobes too. Four seeds, the nine accuracy views against the exact
 path tracer: 6.17 % (0) -> 6.10 % (1: fig6 toward the sun 11.07 -> 10.87 %, the primitive toward the sun 6.81 ->
-6.54 %, no view more than 0.1 points worse) at no measurable cost; 2 (the scaled walk's first direction, its
-splits too) took fig6 toward the sun to 10.44 % but the side views and fig6 from below 0.2-0.4 points worse
-(6.18 %), with the sun lobe taken 0.15 of the time there 6.15 % (docs/rendering.md section 4.1). It stays before
-the scaled walk (``DELTA_M_FROM``), whose phase function differs."""
+6.54 %, no view more than 0.1 points worse) at no measurable cost; over eight seeds 6.18 -> 6.19 %, the views
+toward the sun 0.1 points better and fig6 from below 0.2 worse (8.08 -> 8.29 %). 2 (the scaled walk's first
+direction, its splits too) took fig6 toward the sun to 10.44 % but the side views and fig6 from below 0.2-0.4
+points worse (6.18 %), with the sun lobe taken 0.15 of the time there 6.15 % (docs/rendering.md section 4.1). It
+stays before the scaled walk (``DELTA_M_FROM``), whose phase function differs."""
 
 SECOND_ORDER_SPLITS = 1
 """Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
