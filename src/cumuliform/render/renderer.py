@@ -915,10 +915,11 @@ def _local_fits(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray
     least-squares plane of its window's values per unit opacity against the guide (a log: of the march's radiance
     per unit opacity for the second order, of the weight window's importance for the rest) and the opacity, read
     at the cell's own guide and opacity and kept within the values it combined (no extrapolation past them: at a
-    silhouette the plane would reach beyond its data). Each slope has a ridge (``ridge``, MS_FILTER_OPACITY_RIDGE); the guide's
-    is also shrunk by the cell's leverage, the squared offset of its own guide from the window's mean (the
-    opacity's is not: a silhouette's outermost cell has neighbours on one side only, and the shrink left it 6 %
-    dark on a linear ramp). The window has radius round(1.5 sigma) cells; a neighbour q of p weighs
+    silhouette the plane would reach beyond its data). Each slope has a ridge (``ridge``,
+    MS_FILTER_OPACITY_RIDGE); the guide's is also shrunk by the cell's leverage, the squared offset of its own
+    guide from the window's mean (the opacity's is not: a silhouette's outermost cell has neighbours on one side
+    only, and the shrink left it 6 % dark on a linear ramp). The window has radius round(1.5 sigma) cells; a
+    neighbour q of p weighs
     alpha_q exp(-d^2 / 2 sigma^2) exp(-(r_p - r_q)^2 / 2 guide_range^2) exp(-(value_p - value_q)^2 / 2 kappa^2
     (noise_p + noise_q)), r the guide or ``ranged`` where given: cells whose guides differ much (a sunlit rim
     next to a shadowed body) or whose estimates differ by more than their noise (a bright rim one cell wide)
