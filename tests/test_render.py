@@ -893,9 +893,10 @@ def test_mis_directions_estimate_the_second_order_phase_product():
 
 
 def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
-    """The second pass shares its budget in proportion to the cells' (pooled) standard deviation per path to the
-    power ADAPTIVE_EXPONENT: a noisy half gets that many more paths than a quiet one, every occupied cell keeps a
-    floor, empty cells get none."""
+    """The second pass shares its budget in proportion to the cells' (pooled) standard deviation per path of the
+    light they show, their opacity times that of their light per unit opacity, to the power ADAPTIVE_EXPONENT: a
+    noisy half gets that many more paths than a quiet one, a half-transparent one with the same spread per unit
+    opacity that many fewer, every occupied cell keeps a floor, empty cells get none."""
     from cumuliform.render.renderer import ADAPTIVE_EXPONENT, _adaptive_samples
 
     rows, cols, n0 = 8, 12, 4
@@ -908,27 +909,99 @@ def test_adaptive_paths_go_where_the_pilot_disagrees_and_keep_the_budget():
             x = 1.0 + spread * np.array([1.0, -1.0, 1.0, -1.0])  # variance spread^2 exactly
             pilot[r, c, 0] = x.sum()
             pilot[r, c, 4] = (x * x).sum()
-    extra = _adaptive_samples(pilot, pilot_n, 10_000, 1.0)
+    opaque = np.ones((rows, cols))
+    extra = _adaptive_samples(pilot, pilot_n, 10_000, 1.0, opaque)
     assert abs(int(extra.sum()) - 10_000) <= rows * cols
     assert (extra[:, -2:] == 0).all() and (extra[:, :-2] > 0).all()
     assert extra[:, :4].mean() / extra[:, 6:-2].mean() == pytest.approx(4.0**ADAPTIVE_EXPONENT, rel=0.02)
-    assert (_adaptive_samples(pilot, pilot_n, 0, 1.0) == 0).all()
+    assert (_adaptive_samples(pilot, pilot_n, 0, 1.0, opaque) == 0).all()
+    # the top rows a quarter opaque: their light in the image spreads 4x less, as the quiet cells' does
+    thin = opaque.copy()
+    thin[:3] = 0.25
+    extra = _adaptive_samples(pilot, pilot_n, 10_000, 1.0, thin)
+    assert extra[5:, :4].mean() / extra[:2, :4].mean() == pytest.approx(4.0**ADAPTIVE_EXPONENT, rel=0.05)
+    assert extra[:2, :4].mean() == pytest.approx(extra[5:, 6:-2].mean(), rel=0.05)
+
+
+def test_the_second_orders_stein_choice_keeps_a_one_cell_rim_its_fit_would_blur():
+    """The second order chooses per cell between its fit and the cell's own estimate (``_sure_choice``, the noise
+    scaled by ``MS_SECOND_NOISE_SCALE``, as the quasi-random paths' noise is): a one-cell rim eight times as bright
+    as its neighbours keeps its own value, smooth noisy light mostly takes the fit, and the choice's error is below
+    both the fit's and the unfiltered estimate's."""
+    from cumuliform.render.renderer import MS_FILTER_SECOND, MS_SECOND_NOISE_SCALE, _local_fits, _sure_choice
+
+    rows, cols = 20, 24
+    truth = np.ones((rows, cols))
+    truth[:, 11] = 8.0  # the rim
+    alpha = np.ones((rows, cols))
+    guide = np.zeros((rows, cols))  # a guide that says nothing of the rim
+    reported = (0.2 * truth) ** 2  # the paths' sample variance; the estimates spread MS_SECOND_NOISE_SCALE of it
+    flat = np.zeros((rows, cols), dtype=bool)
+    flat[:, :6] = flat[:, 17:] = True
+    errors = {"fit": 0.0, "own": 0.0, "chosen": 0.0}
+    rim_own, flat_fit = [], []
+    for seed in range(6):
+        noise = np.sqrt(MS_SECOND_NOISE_SCALE * reported) * np.random.default_rng(seed).standard_normal((rows, cols))
+        values = truth + noise
+        fit = _local_fits([values], alpha, guide, 1.5 * MS_FILTER_SECOND, values, reported, kappa=1e6)
+        (chosen,) = _sure_choice([fit, ([values], np.ones_like(values))], [1.0], values,
+                                 MS_SECOND_NOISE_SCALE * reported)
+        for name, image in (("fit", fit[0][0]), ("own", values), ("chosen", chosen)):
+            errors[name] += float(((image - truth) ** 2).sum())
+        own = np.isclose(chosen, values) & ~np.isclose(chosen, fit[0][0])
+        rim_own.append(own[:, 11].mean())
+        flat_fit.append(1.0 - own[flat].mean())
+    assert np.mean(rim_own) > 0.9 and np.mean(flat_fit) > 0.8, (rim_own, flat_fit)
+    assert errors["chosen"] < min(errors["fit"], errors["own"]), errors
+
+
+def test_the_quasi_random_second_order_spreads_less_than_its_sample_variance(monkeypatch):
+    """Why ``MS_SECOND_NOISE_SCALE`` is below 1: the directions out of the first vertex come from a quasi-random
+    sequence per cell, so a cell's second order spreads over seeds less than its paths' sample variance says (on
+    the accuracy views 0.73-0.80 of it toward the sun and from below, 0.90 from the side), while the rest,
+    pseudo-random with pooled tails, spreads more (0.95-1.47)."""
+    import cumuliform.render.renderer as renderer
+
+    calls = []
+    original = renderer._local_fits
+
+    def spy(channels, alpha, guide, sigma, value, noise, *args, **kwargs):
+        calls.append((np.array(value), np.array(noise), np.array(alpha)))
+        return original(channels, alpha, guide, sigma, value, noise, *args, **kwargs)
+
+    monkeypatch.setattr(renderer, "_local_fits", spy)
+    d = 10.0 * blobs(centres=((0.5, 0.5, 0.5, 0.35, 1e-3),))
+    grid = Grid((0, 0, 600), 20.0, d.shape)
+    camera = Camera.view(grid, "side", 32, 24, density=d)
+    sun = Sun(direction=(-1.0, 0.2, 0.3))  # behind the cloud: the forward-scattered light of a rim
+    runs = []
+    for seed in range(12):
+        calls.clear()
+        render(d, grid, camera, sun, settings=RenderSettings(antialias=False, seed=seed))
+        runs.append(calls[:2])
+    ratio = {}
+    for part, name in enumerate(("second", "rest")):
+        values = np.stack([run[part][0] for run in runs])
+        reported = np.stack([run[part][1] for run in runs]).mean(axis=0)
+        shown = runs[0][part][2] ** 2  # as the image shows them: times the opacity
+        ratio[name] = float((shown * values.var(axis=0, ddof=1)).sum() / (shown * reported).sum())
+    assert ratio["second"] < 0.95 and ratio["rest"] > ratio["second"] + 0.3, ratio  # measured 0.87 and 1.65
 
 
 def test_the_filter_smooths_noise_but_keeps_a_rim_beyond_the_noise():
     """The filter's noise term: two cells whose estimates differ by many standard deviations of their noise (a
     one-cell bright rim) keep their values; noise within its own deviation is smoothed."""
-    from cumuliform.render.renderer import _local_linear
+    from cumuliform.render.renderer import _local_fits
 
     rows, cols = 9, 9
     alpha = np.ones((rows, cols))
     guide = np.zeros((rows, cols))
     noisy = 1.0 + 0.1 * np.random.default_rng(4).standard_normal((rows, cols))
-    (smoothed,) = _local_linear([noisy], alpha, guide, 1.5, noisy, np.full((rows, cols), 0.01))
+    (smoothed,) = _local_fits([noisy], alpha, guide, 1.5, noisy, np.full((rows, cols), 0.01))[0]
     assert smoothed.std() < 0.5 * noisy.std()
     rim = np.ones((rows, cols))
     rim[:, 4] = 5.0
-    (kept,) = _local_linear([rim], alpha, guide, 1.5, rim, np.full((rows, cols), 0.01))
+    (kept,) = _local_fits([rim], alpha, guide, 1.5, rim, np.full((rows, cols), 0.01))[0]
     np.testing.assert_allclose(kept[:, 4], 5.0, rtol=1e-3)
     np.testing.assert_allclose(kept[:, 0], 1.0, rtol=1e-3)
 
@@ -1002,14 +1075,14 @@ def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data
     linear in the guide comes out as it went in, where a weighted mean of the same window, whose weights lean
     toward the more opaque side, is off by 3-70 %; where a cell's guide lies far beyond its neighbours' (a
     silhouette) the line is not read past the values it combined. Every channel gets the same weights."""
-    from cumuliform.render.renderer import _local_linear
+    from cumuliform.render.renderer import _local_fits
 
     rows, cols = 12, 12
     guide = np.tile(np.linspace(-4.0, 4.0, cols), (rows, 1))
     alpha = np.tile(np.linspace(0.1, 1.0, cols), (rows, 1))
     per_alpha = 2.0 + 0.4 * guide
     quiet = np.full((rows, cols), 1e-6)
-    line, doubled = _local_linear([per_alpha, 2.0 * per_alpha], alpha, guide, 1.5, per_alpha, quiet)
+    line, doubled = _local_fits([per_alpha, 2.0 * per_alpha], alpha, guide, 1.5, per_alpha, quiet)[0]
     np.testing.assert_allclose(line, per_alpha, rtol=1e-3)
     np.testing.assert_allclose(doubled, 2.0 * line, rtol=1e-5)
     offsets = np.arange(-2, 3)
@@ -1024,7 +1097,7 @@ def test_the_filter_follows_the_march_through_its_window_and_never_past_its_data
     steep = np.tile(np.linspace(0.0, 1.0, 5).tolist() + [2.5] + [-8.0] * 6, (rows, 1))
     light = np.where(cloud > 0, 1.0 + 0.3 * steep, 0.0)
     light[:, 5] = 1.2
-    (fit,) = _local_linear([light], cloud, steep, 1.5, light, np.full((rows, cols), 1.0))
+    (fit,) = _local_fits([light], cloud, steep, 1.5, light, np.full((rows, cols), 1.0))[0]
     assert fit.max() <= 1.3 + 1e-6  # unclamped, the line reads 1.33 in the clear cell beside the silhouette
     assert (fit[:, :6] >= 1.0 - 1e-6).all()
 
@@ -1041,10 +1114,10 @@ def test_the_multiple_scattering_filter_follows_the_light_across_a_silhouettes_o
     guide = np.zeros((rows, cols))
     per_alpha = 3.0 - 2.0 * alpha  # brighter per unit opacity where the cloud is thin
     noisy = np.full((rows, cols), 1.0)  # estimates this far apart still mix
-    (fit,) = renderer._local_linear([per_alpha], alpha, guide, 1.5, per_alpha, noisy)
+    (fit,) = renderer._local_fits([per_alpha], alpha, guide, 1.5, per_alpha, noisy)[0]
     np.testing.assert_allclose(fit, per_alpha, rtol=0.035)  # the opacity's ridge leaves 3 % at the outer cell
     monkeypatch.setattr(renderer, "MS_FILTER_OPACITY_RIDGE", 1e9)
-    (flat,) = renderer._local_linear([per_alpha], alpha, guide, 1.5, per_alpha, noisy)
+    (flat,) = renderer._local_fits([per_alpha], alpha, guide, 1.5, per_alpha, noisy)[0]
     assert (flat[:, 0] / per_alpha[:, 0] < 0.8).all() and (flat[:, 3] / per_alpha[:, 3] > 1.1).all()
 
 

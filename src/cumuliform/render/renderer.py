@@ -103,6 +103,18 @@ unfiltered, each seed 10.8 % and 11.4 %). Eight seeds, the nine accuracy views: 
 6.09 % choosing between 1.5 and 1 cells (every view as good or better; fig6 toward the sun 10.83 -> 10.55 %), 6.14
 % among 1.5, 1 and 0.75; the narrow one alone (1 cell) 6.13 % (docs/rendering.md section 4.1)."""
 
+MS_SECOND_NOISE_SCALE = 0.67
+"""The second order's noise, as its paths' sample variance says, times this in its Stein choice between the fit
+and the cell's own estimate (``_sure_choice``). Its directions out of the first vertex come from a quasi-random
+sequence (``scatter.SEQUENCE_STEPS``), so the paths of a cell are not independent and spread less than their
+sample variance says: over eight seeds the cells' actual variance (weighted by their opacity squared, as the
+image shows them) was 0.74 of the estimate on fig6 toward the sun, 0.73 on the primitive toward the sun, 0.80 on
+fig6 from below and 0.90 on the validation cloud from the side (the rest's, whose walks are pseudo-random and
+whose tails are pooled, 1.47, 1.21, 1.37 and 0.95 times it). With the estimate as it is the choice kept the fit
+on the rims, where it blurs: eight seeds of the sixteenth session's kernel, offline, fig6 toward the sun 10.55 %
+with the fit alone, 10.38 % with the choice, 10.33 % with 0.67, 10.27 % with 0.5 (the validation views 0.1
+points worse), 10.20 % with the second order unfiltered everywhere (but fig6 from below 8.98 % against 8.29 %)."""
+
 MS_FILTER_SURE_RADIUS = 3
 """Radius (cells) of the neighbourhood over which ``_sure_choice`` sums each fit's error terms (eight seeds, the
 nine views: 6.11 % over 5 x 5, 6.09 % over 7 x 7; with 0.75 cells for the narrow fit, 6.23 % over 3 x 3 and
@@ -651,6 +663,10 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
     pad[:height, :width] = alpha
     cells = pad.reshape(rows, block, cols, block)
     occupied = (cells.max(axis=(1, 3)) > 0.0).astype(np.uint8)
+    # cell opacity: the mean over the cell's pixels inside the image
+    inside = np.zeros_like(pad)
+    inside[:height, :width] = 1.0
+    cell_alpha = cells.sum(axis=(1, 3)) / inside.reshape(rows, block, cols, block).sum(axis=(1, 3))
     if settings.ms_delta_m:
         f, albedo_s, g_forward_s, back_weight_s = scatter.delta_m(settings.albedo, settings.g_forward,
                                                                   settings.g_back, settings.back_weight)
@@ -676,7 +692,7 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
     cell_of = np.arange(rows * cols)
     pilot_cell = np.repeat(cell_of, pilot_n.ravel())
     pilot_sums = _cell_sums(pilot, pilot_cell, (rows, cols), sun_weight)
-    extra_n = _adaptive_samples(pilot_sums, pilot_n, adaptive_n, sun_weight)
+    extra_n = _adaptive_samples(pilot_sums, pilot_n, adaptive_n, sun_weight, cell_alpha)
     # one array for both passes' records (MS_BYTES_PER_PATH): the pilot's copied in, the second pass's traced in
     paths = np.empty((n_pilot + int(extra_n.sum()), scatter.PATH_FIELDS), dtype=np.float32)
     paths[:n_pilot] = pilot
@@ -691,10 +707,6 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
     ms = (total[..., 0] / n[..., 0]).astype(np.float32)
     sky = (total[..., 1:4] / n).astype(np.float32)
     channels = [ms] + ([sky[..., c] for c in range(3)] if env.physical else [])
-    # cell opacity: the mean over the cell's pixels inside the image
-    inside = np.zeros_like(pad)
-    inside[:height, :width] = 1.0
-    cell_alpha = cells.sum(axis=(1, 3)) / inside.reshape(rows, block, cols, block).sum(axis=(1, 3))
     if settings.ms_filter > 0.0:
         lum = np.zeros_like(pad)
         lum[:height, :width] = march.sum(axis=2)
@@ -717,8 +729,11 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         mean = _path_moments(total, count, sun_weight)[0]
         second_mean = sun_weight * total[..., 5] / count
         second = (total[..., 5] / n[..., 0]).astype(np.float32)
-        second_filtered = _local_linear([second], cell_alpha, guide, MS_FILTER_SECOND * settings.ms_filter,
-                                        *moments(second_mean, total[..., 6]))
+        second_value, second_noise = moments(second_mean, total[..., 6])
+        second_filtered = _sure_choice(
+            [_local_fits([second], cell_alpha, guide, MS_FILTER_SECOND * settings.ms_filter, second_value,
+                         second_noise), ([second], np.ones_like(second_value))],
+            [sun_weight], second_value, MS_SECOND_NOISE_SCALE * second_noise)
         importance = total[..., 8] / np.maximum(total[..., 9], 1.0)
         rest_value, rest_noise = moments(mean - second_mean, total[..., 7])
         rest = _sure_choice([_local_fits([ms - second] + channels[1:], cell_alpha,
@@ -837,9 +852,15 @@ def _cell_sums(paths: np.ndarray, cell: np.ndarray, shape: tuple[int, int], sun_
     return out.reshape(*shape, 11)
 
 
-ADAPTIVE_PILOT = 0.25
+ADAPTIVE_PILOT = 0.15
 """Share of the path budget spent evenly (at least one path per cell) before the rest goes where the paths
-disagree most (docs/rendering.md section 4.1)."""
+disagree most (docs/rendering.md section 4.1; 0.25 until the seventeenth session: eight seeds of fig6 toward the
+sun 10.55 % with 0.25, 10.42 % with 0.15, 10.60 % with 0.1, 10.89 % with 0.35)."""
+
+ADAPTIVE_PILOT_PATHS = 4
+"""Fewest pilot paths per cell (all of them where the mean is less): two paths say little of how a cell's paths
+spread. At 16 paths per cell on average a pilot of 2 (0.15 of 16) left the multiple scattering of a thick blob
+12-25 % noisier than one of 4."""
 
 ADAPTIVE_EXPONENT = 1.5
 """The second pass shares its paths in proportion to each cell's standard deviation per path to this power. 1
@@ -855,7 +876,7 @@ def _ms_allocation(occupied: np.ndarray, settings: RenderSettings) -> tuple[np.n
     average, ``ms_paths`` in all at most."""
     cells = int(occupied.sum())
     mean = _paths_per_cell(cells, settings)
-    pilot = max(1, int(round(ADAPTIVE_PILOT * mean)))
+    pilot = min(mean, max(ADAPTIVE_PILOT_PATHS, int(round(ADAPTIVE_PILOT * mean))))
     return (occupied.astype(np.int32) * pilot), (mean - pilot) * cells
 
 
@@ -864,16 +885,20 @@ def _paths_per_cell(cells: int, settings: RenderSettings) -> int:
     return max(1, min(settings.ms_samples, settings.ms_paths // max(1, cells)))
 
 
-def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_weight: float) -> np.ndarray:
-    """Paths per cell (int32) for the second pass: ``budget`` shared in proportion to each cell's standard
-    deviation per path (the pilot's, pooled over its 3 x 3 neighbours: a few paths per cell say little alone) to
-    the power ``ADAPTIVE_EXPONENT``; every occupied cell keeps a floor of a tenth of the mean share, and none
-    takes more than 16 times it."""
+def _adaptive_samples(pilot: np.ndarray, pilot_n: np.ndarray, budget: int, sun_weight: float,
+                      cell_alpha: np.ndarray) -> np.ndarray:
+    """Paths per cell (int32) for the second pass: ``budget`` shared in proportion to the standard deviation per
+    path of each cell's light in the image, its opacity ``cell_alpha`` times that of its light per unit opacity
+    (the pilot's, pooled over its 3 x 3 neighbours: a few paths per cell say little alone), to the power
+    ``ADAPTIVE_EXPONENT``; every occupied cell keeps a floor of a tenth of the mean share, and none takes more
+    than 16 times it. The opacity, because the paths estimate light per unit opacity and a pixel shows it times
+    its opacity: a thin rim's outermost cells, bright per unit opacity, had taken paths for noise the image
+    scales down (eight seeds of fig6 toward the sun 10.55 -> 10.38 %)."""
     if budget <= 0:
         return np.zeros_like(pilot_n)
     occupied = pilot_n > 0
     n = np.maximum(pilot_n, 1).astype(np.float64)
-    var = _path_moments(pilot, n, sun_weight)[1] * occupied
+    var = _path_moments(pilot, n, sun_weight)[1] * cell_alpha.astype(np.float64) ** 2 * occupied
     pooled = _box(var * n) / np.maximum(_box(n * occupied), 1.0)
     weight = pooled ** (0.5 * ADAPTIVE_EXPONENT) * occupied  # the deviation to the power ADAPTIVE_EXPONENT
     if not weight.any():
@@ -897,14 +922,6 @@ def _box(a: np.ndarray, radius: int = 1) -> np.ndarray:
     rows, cols = a.shape
     span = range(-radius, radius + 1)
     return sum(p[radius + dy:radius + dy + rows, radius + dx:radius + dx + cols] for dy in span for dx in span)
-
-
-def _local_linear(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,
-                  value: np.ndarray, noise: np.ndarray, kappa: float = MS_FILTER_KAPPA,
-                  guide_range: float = MS_FILTER_RANGE, ridge: float = MS_FILTER_RIDGE,
-                  ranged: np.ndarray | None = None) -> list[np.ndarray]:
-    """``_local_fits``'s channels."""
-    return _local_fits(channels, alpha, guide, sigma, value, noise, kappa, guide_range, ridge, ranged)[0]
 
 
 def _local_fits(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray, sigma: float,

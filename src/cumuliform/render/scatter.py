@@ -92,9 +92,11 @@ direction, its splits too) took fig6 toward the sun to 10.44 % but the side view
 points worse (6.18 %), with the sun lobe taken 0.15 of the time there 6.15 % (docs/rendering.md section 4.1). It
 stays before the scaled walk (``DELTA_M_FROM``), whose phase function differs."""
 
-SECOND_ORDER_SPLITS = 1
+SECOND_ORDER_SPLITS = 2
 """Extra second-order estimates per path from its first vertex (docs/rendering.md section 4.1: 1.5-3x less
-second-order variance for 10-25 % more time)."""
+second-order variance for 10-25 % more time). 2 since the seventeenth session: with the second order's Stein
+choice (``renderer.MS_SECOND_NOISE_SCALE``), eight seeds of fig6 toward the sun 10.55 -> 9.90 % against the exact
+path tracer (the nine views 6.10 -> 6.02 %), for about a tenth more path-tracer time."""
 
 DELTA_FRACTION = 0.35
 """The share of delta-M's forward peak (g_forward^2) taken out of the forward lobe. All of it made the scaled walk
