@@ -653,9 +653,9 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
     local planes against a guide and the opacity (``_local_fits``:
     the second order against the march's noise-free radiance per unit opacity, the rest against the weight
     window's importance at the paths' second vertices; by Stein's risk estimate, ``_sure_choice``, each cell
-    takes the second order's fit or its own estimate, and the rest's wide or narrow fit), then per pixel its opacity times the bilinear
-    interpolation of the cells' radiance per unit opacity (so the light keeps the silhouette of the
-    full-resolution march). Under the physical sky also the multiply scattered sky and ground light (height,
+    takes the second order's fit or its own estimate, and the rest's wide or narrow fit), then per pixel its
+    opacity times the bilinear interpolation of the cells' radiance per unit opacity (so the light keeps the
+    silhouette of the full-resolution march). Under the physical sky also the multiply scattered sky and ground light (height,
     width, 3), filtered with the rest; else None."""
     height, width = alpha.shape
     block, rows, cols = _ms_cells(width, height, settings.ms_pixels)
@@ -854,8 +854,8 @@ def _cell_sums(paths: np.ndarray, cell: np.ndarray, shape: tuple[int, int], sun_
 
 ADAPTIVE_PILOT = 0.15
 """Share of the path budget spent evenly (at least ``ADAPTIVE_PILOT_PATHS`` per cell) before the rest goes where
-the paths disagree most (docs/rendering.md section 4.1; 0.25 until the seventeenth session: eight seeds of fig6 toward the
-sun 10.55 % with 0.25, 10.42 % with 0.15, 10.60 % with 0.1, 10.89 % with 0.35)."""
+the paths disagree most (docs/rendering.md section 4.1; 0.25 until the seventeenth session: eight seeds of fig6
+toward the sun 10.55 % with 0.25, 10.42 % with 0.15, 10.60 % with 0.1, 10.89 % with 0.35)."""
 
 ADAPTIVE_PILOT_PATHS = 4
 """Fewest pilot paths per cell (all of them where the mean is less): two paths say little of how a cell's paths
