@@ -955,21 +955,29 @@ def test_the_second_orders_stein_choice_keeps_a_one_cell_rim_its_fit_would_blur(
     assert errors["chosen"] < min(errors["fit"], errors["own"]), errors
 
 
-def test_the_quasi_random_second_order_spreads_less_than_its_sample_variance(monkeypatch):
-    """Why ``MS_SECOND_NOISE_SCALE`` is below 1: the directions out of the first vertex come from a quasi-random
-    sequence per cell, so a cell's second order spreads over seeds less than its paths' sample variance says (on
-    the accuracy views 0.73-0.80 of it toward the sun and from below, 0.90 from the side), while the rest,
-    pseudo-random with pooled tails, spreads more (0.95-1.47)."""
+def spy_on_fits(monkeypatch):
+    """The arguments of every ``renderer._local_fits`` call, in order (channels, alpha, guide, sigma, value, noise
+    as arrays), recorded while the real fits run."""
     import cumuliform.render.renderer as renderer
 
     calls = []
     original = renderer._local_fits
 
     def spy(channels, alpha, guide, sigma, value, noise, *args, **kwargs):
-        calls.append((np.array(value), np.array(noise), np.array(alpha)))
+        calls.append(([np.array(c) for c in channels], np.array(alpha), np.array(guide), sigma, np.array(value),
+                      np.array(noise)))
         return original(channels, alpha, guide, sigma, value, noise, *args, **kwargs)
 
     monkeypatch.setattr(renderer, "_local_fits", spy)
+    return calls
+
+
+def test_the_quasi_random_second_order_spreads_less_than_its_sample_variance(monkeypatch):
+    """Why ``MS_SECOND_NOISE_SCALE`` is below 1: the directions out of the first vertex come from a quasi-random
+    sequence per cell, so a cell's second order spreads over seeds less than its paths' sample variance says (on
+    the accuracy views 0.73-0.80 of it toward the sun and from below, 0.90 from the side), while the rest,
+    pseudo-random with pooled tails, spreads more (0.95-1.47)."""
+    calls = spy_on_fits(monkeypatch)
     d = 10.0 * blobs(centres=((0.5, 0.5, 0.5, 0.35, 1e-3),))
     grid = Grid((0, 0, 600), 20.0, d.shape)
     camera = Camera.view(grid, "side", 32, 24, density=d)
@@ -981,9 +989,9 @@ def test_the_quasi_random_second_order_spreads_less_than_its_sample_variance(mon
         runs.append(calls[:2])
     ratio = {}
     for part, name in enumerate(("second", "rest")):
-        values = np.stack([run[part][0] for run in runs])
-        reported = np.stack([run[part][1] for run in runs]).mean(axis=0)
-        shown = runs[0][part][2] ** 2  # as the image shows them: times the opacity
+        values = np.stack([run[part][4] for run in runs])
+        reported = np.stack([run[part][5] for run in runs]).mean(axis=0)
+        shown = runs[0][part][1] ** 2  # as the image shows them: times the opacity
         ratio[name] = float((shown * values.var(axis=0, ddof=1)).sum() / (shown * reported).sum())
     assert ratio["second"] < 0.95 and ratio["rest"] > ratio["second"] + 0.3, ratio  # measured 0.87 and 1.65
 
@@ -1128,14 +1136,7 @@ def test_the_filter_gets_the_second_order_apart_and_a_guide_to_the_diffuse_light
     of the cloud the sun lights: mirroring the sun mirrors where the guide is high."""
     import cumuliform.render.renderer as renderer
 
-    calls = []
-    original = renderer._local_fits
-
-    def spy(channels, alpha, guide, *args, **kwargs):
-        calls.append(([np.array(c) for c in channels], np.array(guide)))
-        return original(channels, alpha, guide, *args, **kwargs)
-
-    monkeypatch.setattr(renderer, "_local_fits", spy)
+    calls = spy_on_fits(monkeypatch)
     d = blobs(centres=((0.5, 0.5, 0.5, 0.35, 1e-3),))
     grid = Grid((0, 0, 600), 20.0, d.shape)
     camera = Camera.view(grid, "side", 32, 24, density=d)
@@ -1143,7 +1144,7 @@ def test_the_filter_gets_the_second_order_apart_and_a_guide_to_the_diffuse_light
     def parts(density, sun):
         calls.clear()
         render(density, grid, camera, sun, settings=RenderSettings(antialias=False, ms_samples=64))
-        ((second,), _), (rest, guide), *narrower = calls  # the rest fitted at each of MS_FILTER_REST_SIGMAS
+        ((second,), *_), (rest, _, guide, *_), *narrower = calls  # the rest fitted at each of MS_FILTER_REST_SIGMAS
         assert len(narrower) == len(renderer.MS_FILTER_REST_SIGMAS) - 1
         return float(second.sum() / (second.sum() + rest[0].sum())), guide
 

@@ -655,8 +655,8 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
     window's importance at the paths' second vertices; by Stein's risk estimate, ``_sure_choice``, each cell
     takes the second order's fit or its own estimate, and the rest's wide or narrow fit), then per pixel its
     opacity times the bilinear interpolation of the cells' radiance per unit opacity (so the light keeps the
-    silhouette of the full-resolution march). Under the physical sky also the multiply scattered sky and ground light (height,
-    width, 3), filtered with the rest; else None."""
+    silhouette of the full-resolution march). Under the physical sky also the multiply scattered sky and ground
+    light (height, width, 3), filtered with the rest; else None."""
     height, width = alpha.shape
     block, rows, cols = _ms_cells(width, height, settings.ms_pixels)
     pad = np.zeros((rows * block, cols * block), dtype=np.float32)
