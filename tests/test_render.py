@@ -1175,6 +1175,47 @@ def test_spread_stride_visits_every_index_once_and_spreads_each_threads_share():
         assert abs(sum(r in first for r in band) - len(band) / 2) <= 2
 
 
+def test_the_sweeps_layout_is_numpys_transpose():
+    """``kernels.permuted``, the sweep's parallel copy of the grid in its axis order, for every order."""
+    import itertools
+
+    a = np.random.default_rng(3).random((5, 6, 7), dtype=np.float32)
+    for perm in itertools.permutations(range(3)):
+        moved = kernels.permuted(a, np.array(perm, dtype=np.int64))
+        assert moved.flags.c_contiguous and np.array_equal(moved, np.transpose(a, perm)), perm
+
+
+@pytest.mark.parametrize("block", [1, 3, 4])
+def test_the_path_tracers_cells_are_read_bilinearly_at_each_pixel_and_times_its_opacity(block):
+    """``kernels.upsampled_by_opacity`` against scipy's linear interpolation (``map_coordinates``, order 1, edge
+    values beyond the outermost cell centres), on an image whose edge cells are clipped."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(4)
+    height, width = 3 * block + 2, 5 * block + 1
+    rows, cols = -(-height // block), -(-width // block)
+    cells = rng.random((4, rows, cols), dtype=np.float32)
+    alpha = rng.random((height, width), dtype=np.float32)
+    out = kernels.upsampled_by_opacity(cells, alpha, block)
+    v, u = np.meshgrid((np.arange(height) + 0.5) / block - 0.5, (np.arange(width) + 0.5) / block - 0.5, indexing="ij")
+    for c in range(4):
+        expected = alpha * ndimage.map_coordinates(cells[c].astype(np.float64), [v, u], order=1, mode="nearest")
+        np.testing.assert_allclose(out[..., c], expected, rtol=1e-5, atol=1e-7)
+    if block == 1:
+        assert np.array_equal(out, alpha[..., None] * np.moveaxis(cells, 0, -1))
+
+
+def test_the_path_tracers_light_is_tinted_in_place_as_numpy_would():
+    """``kernels.add_tinted``: the same float32 bits as numpy's expression of it."""
+    rng = np.random.default_rng(5)
+    out = rng.random((6, 9, 3), dtype=np.float32)
+    light = rng.random((6, 9, 4), dtype=np.float32)
+    tint = rng.random((6, 9, 6), dtype=np.float32)
+    expected = out + (light[..., :1] * tint[..., :3] + light[..., 1:] * tint[..., 3:])
+    kernels.add_tinted(out, light, tint)
+    assert np.array_equal(out, expected)
+
+
 @pytest.mark.parametrize("rows", [256, 8])
 def test_a_forced_collision_has_the_flights_probability_and_distance_distribution(rows):
     """``scatter._forced_collision`` on a uniform box, a ray along x through it (optical depth 2): the

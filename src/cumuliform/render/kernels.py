@@ -47,7 +47,7 @@ from cumuliform.render.jit import njit_inlined
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "below_radiance", "render_kernel",
     "box_interval", "brick_clearance", "brick_exit", "brick_max", "brick_maxima", "occupied", "sun_depth_at",
-    "neighbour_contrast", "spread_stride",
+    "neighbour_contrast", "spread_stride", "upsampled_by_opacity", "add_tinted",
 ]
 
 BRICK = 8
@@ -205,10 +205,12 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
     for j in prange(n1):
         for i in range(n2):
             tau[first, j, i] = scale * density[first, j, i] * 0.5 * length
+    stride = spread_stride(n1)
     for m in range(1, n0):
         k = first - step * m
         prev = k + step
-        for j in prange(n1):
+        for t in prange(n1):
+            j = (t * stride) % n1  # the rows spread over the threads: a cloud field's clouds fill a band of them
             clear = True
             for jj in range(max(j - 1, 0), min(j + 2, n1)):
                 if filled[k, jj] or filled[prev, jj]:
@@ -239,6 +241,24 @@ def sweep_optical_depth(density, scale, h, d0, d1, d2):
                     mid = _sigma_at(density, scale, k + 0.5 * step, j + 0.5 * o1, i + 0.5 * o2)
                     tau[k, j, i] = tp + length / 6.0 * (here + 4.0 * mid + sp)
     return tau
+
+
+@njit(cache=True, parallel=True)
+def permuted(density, perm):
+    """``np.ascontiguousarray(np.transpose(density, perm))`` in parallel (the sweep's layout of fig5's grid took
+    60 ms on one core): axis m of the result is the density's axis ``perm[m]``."""
+    nz, ny, nx = density.shape
+    shape = np.array([nz, ny, nx])
+    step = np.array([ny * nx, nx, 1])  # elements between neighbours along each axis of the (C-ordered) density
+    n0, n1, n2 = shape[perm[0]], shape[perm[1]], shape[perm[2]]
+    s0, s1, s2 = step[perm[0]], step[perm[1]], step[perm[2]]
+    flat = np.ascontiguousarray(density).reshape(-1)
+    out = np.empty((n0, n1, n2), dtype=density.dtype)
+    for a in prange(n0):
+        for b in range(n1):
+            for c in range(n2):
+                out[a, b, c] = flat[a * s0 + b * s1 + c * s2]
+    return out
 
 
 @njit(cache=True, fastmath=True, parallel=True)
@@ -349,6 +369,52 @@ def neighbour_contrast(image):
                     best = max(best, abs(lum[dr, dc] - lum[r, c]))
             out[r, c] = best
     return out
+
+
+@njit(cache=True, parallel=True)
+def upsampled_by_opacity(cells, alpha, block):
+    """float32 (h, w, c): each pixel's opacity ``alpha`` (h, w) times ``cells`` (c, rows, cols), the path tracer's
+    light per unit opacity on cells of block x block pixels, read bilinearly at the pixel's centre (cell-centre
+    coordinates (pixel + 0.5) / block - 0.5, clamped to the edge cells). One parallel pass for every channel, in
+    float32 as numpy's separable form computed it (the same bits): that took 75 ms of fig5's frame on one core."""
+    channels, rows, cols = cells.shape
+    height, width = alpha.shape
+    out = np.empty((height, width, channels), dtype=np.float32)
+    c0 = np.empty(width, dtype=np.int64)
+    c1 = np.empty(width, dtype=np.int64)
+    fc = np.empty(width, dtype=np.float32)
+    for x in range(width):
+        c0[x], c1[x], fc[x] = _upsample_axis(x, block, cols)
+    one = np.float32(1.0)
+    for y in prange(height):
+        r0, r1, fr = _upsample_axis(y, block, rows)
+        for x in range(width):
+            f = fc[x]
+            for k in range(channels):
+                top = cells[k, r0, c0[x]] * (one - f) + cells[k, r0, c1[x]] * f
+                bottom = cells[k, r1, c0[x]] * (one - f) + cells[k, r1, c1[x]] * f
+                out[y, x, k] = alpha[y, x] * (top * (one - fr) + bottom * fr)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def add_tinted(out, light, tint):
+    """``out`` (h, w, 3) += the path tracer's light under the physical sky: ``light`` (h, w, 4), the sun's
+    multiple scattering per unit irradiance and the sky's r, g, b, times each pixel's ``tint`` (h, w, 6), the
+    sun's irradiance and the haze's transmittance at the cloud (``_trace``). In place and in one parallel pass,
+    in float32 in numpy's order (the same bits): numpy's temporaries took 40 ms of fig5's frame."""
+    height, width = light.shape[0], light.shape[1]
+    for y in prange(height):
+        for x in range(width):
+            for c in range(3):
+                out[y, x, c] += light[y, x, 0] * tint[y, x, c] + light[y, x, 1 + c] * tint[y, x, 3 + c]
+
+
+@njit(cache=True, inline="always")
+def _upsample_axis(pixel, block, n):
+    c = min(max((pixel + 0.5) / block - 0.5, 0.0), n - 1.0)
+    i0 = min(int(math.floor(c)), max(n - 2, 0))
+    return i0, min(i0 + 1, n - 1), np.float32(c - i0)
 
 
 def brick_maxima(density: np.ndarray, bricks: tuple[int, ...]) -> dict[int, np.ndarray]:

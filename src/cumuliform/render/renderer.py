@@ -315,7 +315,7 @@ def _sweep(density: np.ndarray, scale: float, h: float, direction: np.ndarray) -
     """(tau_p, perm, iperm, comps): optical depth toward ``direction`` (world, unit) of every voxel, in the
     sweep's layout (see ``_sweep_layout``)."""
     perm, iperm, comps = _sweep_layout(direction)
-    moved = density if perm[0] == 0 else np.ascontiguousarray(np.transpose(density, perm))
+    moved = density if perm[0] == 0 else kernels.permuted(density, perm)
     tau = kernels.sweep_optical_depth(moved, scale, h, comps[0], comps[1], comps[2])
     return tau, perm, iperm, comps
 
@@ -545,13 +545,12 @@ def render(
         if shading == "physical" and settings.antialias and settings.supersample == 1:
             _antialias(out, settings.antialias_budget, settings.antialias_tolerance, march)
         if path_traced:
-            ms, ms_sky = _path_traced(d, k, maxima[scatter.MS_BRICK], tau_p, perm, iperm, sp, sun_occ, origin, h,
-                                      camera, sun_dir, float(sun_irr.mean()), settings, alpha, out, env, below,
-                                      ground is not None)
+            light = _path_traced(d, k, maxima[scatter.MS_BRICK], tau_p, perm, iperm, sp, sun_occ, origin, h, camera,
+                                 sun_dir, float(sun_irr.mean()), settings, alpha, out, env, below, ground is not None)
             if env.physical:
-                out += ms[..., None] * tint[..., :3] + ms_sky * tint[..., 3:]
+                kernels.add_tinted(out, light, tint)
             else:
-                out += ms[..., None] * sun_irr.astype(np.float32)[None, None, :]
+                out += light[..., :1] * sun_irr.astype(np.float32)[None, None, :]
         if env.physical and sky.atmosphere.settings.sun_disk:
             _add_sun_disk(out, alpha, camera, sky, ground is not None)
     return out
@@ -647,16 +646,16 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
                  iperm: np.ndarray, sp: np.ndarray, sun_occ: np.ndarray, origin: np.ndarray, h: float, camera: Camera,
                  sun_dir: np.ndarray, sun_weight: float, settings: RenderSettings, alpha: np.ndarray,
                  march: np.ndarray, env: _Environment, below: np.ndarray,
-                 has_ground: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """Multiply scattered sun radiance per unit irradiance (height, width) float32: ``scatter.ms_kernel`` on cells
-    of n x n pixels (the paths' light per unit opacity, their tails pooled by ``_pool_third_vertex``), smoothed by
-    local planes against a guide and the opacity (``_local_fits``:
+                 has_ground: bool) -> np.ndarray:
+    """Multiply scattered light (height, width, channels) float32, channel 0 the sun's radiance per unit
+    irradiance: ``scatter.ms_kernel`` on cells of n x n pixels (the paths' light per unit opacity, their tails
+    pooled by ``_pool_third_vertex``), smoothed by local planes against a guide and the opacity (``_local_fits``:
     the second order against the march's noise-free radiance per unit opacity, the rest against the weight
     window's importance at the paths' second vertices; by Stein's risk estimate, ``_sure_choice``, each cell
     takes the second order's fit or its own estimate, and the rest's wide or narrow fit), then per pixel its
     opacity times the bilinear interpolation of the cells' radiance per unit opacity (so the light keeps the
-    silhouette of the full-resolution march). Under the physical sky also the multiply scattered sky and ground
-    light (height, width, 3), filtered with the rest; else None."""
+    silhouette of the full-resolution march, ``kernels.upsampled_by_opacity``). Under the physical sky channels 1-3
+    hold the multiply scattered sky and ground light, filtered with the rest; else there is one channel."""
     height, width = alpha.shape
     block, rows, cols = _ms_cells(width, height, settings.ms_pixels)
     pad = np.zeros((rows * block, cols * block), dtype=np.float32)
@@ -746,13 +745,7 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, tau_p: np.ndarray,
         per_alpha = [second_filtered[0] + rest[0]] + rest[1:]
     else:
         per_alpha = channels
-    if block == 1:
-        images = [alpha * c for c in per_alpha]
-    else:
-        v = (np.arange(height) + 0.5) / block - 0.5
-        u = (np.arange(width) + 0.5) / block - 0.5
-        images = [alpha * _bilinear_rows_cols(c, v, u) for c in per_alpha]
-    return images[0], (np.stack(images[1:], axis=-1) if env.physical else None)
+    return kernels.upsampled_by_opacity(np.stack(per_alpha), alpha, block)
 
 
 MS_BYTES_PER_PATH = 130
@@ -1026,16 +1019,3 @@ def _sure_choice(candidates: list[tuple[list[np.ndarray], np.ndarray]], shares: 
         risks.append(_box((fit - value) ** 2 + 2.0 * noise * hat - noise, MS_FILTER_SURE_RADIUS))
     best = np.argmin(np.stack(risks), axis=0)
     return [np.choose(best, [channels[c] for channels, _ in candidates]) for c in range(len(shares))]
-
-
-def _bilinear_rows_cols(a: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """a sampled bilinearly at every (v[i], u[j]) (cell-centre coordinates, clamped to the edge cells)."""
-    def axis(c: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        c = np.clip(c, 0.0, n - 1.0)
-        i0 = np.minimum(np.floor(c).astype(np.int64), max(n - 2, 0))
-        return i0, np.minimum(i0 + 1, n - 1), (c - i0).astype(np.float32)
-    r0, r1, fr = axis(v, a.shape[0])
-    c0, c1, fc = axis(u, a.shape[1])
-    top = a[r0][:, c0] * (1 - fc) + a[r0][:, c1] * fc
-    bottom = a[r1][:, c0] * (1 - fc) + a[r1][:, c1] * fc
-    return (top * (1 - fr)[:, None] + bottom * fr[:, None]).astype(np.float32)

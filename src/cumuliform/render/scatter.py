@@ -664,42 +664,45 @@ def ms_kernel(density, scale, maj, clear, brick, origin, h, tau_p, perm, iperm, 
     hi = np.array([origin[0] + h * nx, origin[1] + h * ny, origin[2] + h * nz])
     aspect = width / height
     rows, cols = samples.shape
-    stride = spread_stride(rows)
-    for t in prange(rows):
-        r = (t * stride) % rows  # each thread's share spread over the image (``kernels.spread_stride``)
+    stride = spread_stride(rows * cols)
+    for t in prange(rows * cols):
+        # each thread's share of cells spread over the image (``kernels.spread_stride``), cell by cell: a frame's
+        # clouds fill a band of rows, and shares of whole rows left one of two threads idle a tenth of the time
+        cell = (t * stride) % (rows * cols)
+        r = cell // cols
+        q = cell % cols
         stack = np.empty((STACK, 8))
         steps = np.empty((FORCED_STEPS, 3))
         u = np.empty(SEQUENCE_DIMS)
         shift = np.empty(SEQUENCE_DIMS)
-        for q in range(cols):
-            y0 = r * block
-            x0 = q * block
-            bh = min(block, height - y0)
-            bw = min(block, width - x0)
-            state = _seed(seed, 2 * r + stream, q)
-            shift_state = _seed(seed, 2 * (rows + r) + stream, q)
-            for j in range(SEQUENCE_DIMS):
-                shift_state, shift[j] = _uniform(shift_state)
-            for k in range(samples[r, q]):
-                rec = paths[first[r * cols + q] + k]
-                # a while loop, not a for loop with a break: Numba 0.68 miscompiled a draft with the latter (the
-                # sums of the paths that collided on their first try came out wrong)
-                attempt = 0
-                while attempt < tries and (attempt == 0 or rec[PATH_HIT] == 0.0):
-                    attempt += 1
-                    if attempt == 1:
-                        _sequence_point(shift, float(k + 1), u)
-                    else:
-                        for j in range(SEQUENCE_DIMS):
-                            state, u[j] = _uniform(state)
-                    yv = (1.0 - 2.0 * (y0 + u[0] * bh) / height) * tan_half
-                    xv = (2.0 * (x0 + u[1] * bw) / width - 1.0) * tan_half * aspect
-                    dx = forward[0] + xv * right[0] + yv * true_up[0]
-                    dy = forward[1] + xv * right[1] + yv * true_up[1]
-                    dz = forward[2] + xv * right[2] + yv * true_up[2]
-                    n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-                    state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density,
-                                     scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ,
-                                     sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s,
-                                     back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, steps,
-                                     rec, u)
+        y0 = r * block
+        x0 = q * block
+        bh = min(block, height - y0)
+        bw = min(block, width - x0)
+        state = _seed(seed, 2 * r + stream, q)
+        shift_state = _seed(seed, 2 * (rows + r) + stream, q)
+        for j in range(SEQUENCE_DIMS):
+            shift_state, shift[j] = _uniform(shift_state)
+        for k in range(samples[r, q]):
+            rec = paths[first[r * cols + q] + k]
+            # a while loop, not a for loop with a break: Numba 0.68 miscompiled a draft with the latter (the
+            # sums of the paths that collided on their first try came out wrong)
+            attempt = 0
+            while attempt < tries and (attempt == 0 or rec[PATH_HIT] == 0.0):
+                attempt += 1
+                if attempt == 1:
+                    _sequence_point(shift, float(k + 1), u)
+                else:
+                    for j in range(SEQUENCE_DIMS):
+                        state, u[j] = _uniform(state)
+                yv = (1.0 - 2.0 * (y0 + u[0] * bh) / height) * tan_half
+                xv = (2.0 * (x0 + u[1] * bw) / width - 1.0) * tan_half * aspect
+                dx = forward[0] + xv * right[0] + yv * true_up[0]
+                dy = forward[1] + xv * right[1] + yv * true_up[1]
+                dz = forward[2] + xv * right[2] + yv * true_up[2]
+                n = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+                state = _ms_path(cam_pos[0], cam_pos[1], cam_pos[2], dx * n, dy * n, dz * n, state, density,
+                                 scale, maj, clear, brick, origin, h, lo, hi, tau_p, perm, iperm, sp, sun_occ,
+                                 sun_dir, albedo, g_forward, g_back, back_weight, f, albedo_s, g_forward_s,
+                                 back_weight_s, physical, skyview, geo, below, has_ground, ground_far, stack, steps,
+                                 rec, u)
