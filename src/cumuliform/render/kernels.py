@@ -47,7 +47,7 @@ from cumuliform.render.jit import njit_inlined
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "below_radiance", "render_kernel",
     "box_interval", "brick_clearance", "brick_exit", "brick_max", "brick_maxima", "occupied", "sun_depth_at",
-    "neighbour_contrast", "spread_stride", "upsampled_by_opacity", "add_tinted",
+    "neighbour_contrast", "spread_stride", "upsampled_by_opacity", "add_tinted", "window_sums",
 ]
 
 BRICK = 8
@@ -395,6 +395,67 @@ def upsampled_by_opacity(cells, alpha, block):
                 bottom = cells[k, r1, c0[x]] * (one - f) + cells[k, r1, c1[x]] * f
                 out[y, x, k] = alpha[y, x] * (top * (one - fr) + bottom * fr)
     return out
+
+
+@njit(cache=True, parallel=True)
+def window_sums(weights, offsets, pa, px, pys, r):
+    """The weighted sums of the path tracer's filter (``renderer._local_fits``) over each cell's window, in one
+    parallel pass, in float64 in the order numpy's loop over the window took them (the same bits; 60-80 ms a fit
+    on fig5's frame). ``weights`` (windows, rows, cols): each neighbour's weight; ``offsets`` (windows, 2): its
+    (dy, dx); ``pa``, ``px``: the opacity and the guide, ``pys`` (channels, ...) the values, all padded by ``r``.
+    Returns (sums (6, rows, cols) of w, w dg, w do, w dg^2, w do^2, w dg do, where dg and do are the neighbour's
+    guide and opacity less the cell's; ysums (3, channels, rows, cols) of w y, w dg y, w do y; lo, hi (channels,
+    rows, cols): the least and the largest value of the neighbours weighing over 1 % of the window's sum)."""
+    n_win, rows, cols = weights.shape
+    n_ch = pys.shape[0]
+    sums = np.empty((6, rows, cols))
+    ysums = np.empty((3, n_ch, rows, cols))
+    lo = np.empty((n_ch, rows, cols))
+    hi = np.empty((n_ch, rows, cols))
+    for i in prange(rows):
+        acc = np.empty((3, n_ch))
+        for j in range(cols):
+            x = px[r + i, r + j]
+            a = pa[r + i, r + j]
+            s_w = s_g = s_o = s_gg = s_oo = s_go = 0.0
+            acc[:] = 0.0
+            for k in range(n_win):
+                yy = r + offsets[k, 0] + i
+                xx = r + offsets[k, 1] + j
+                w = weights[k, i, j]
+                dg = px[yy, xx] - x
+                do = pa[yy, xx] - a
+                s_w += w
+                s_g += w * dg
+                s_o += w * do
+                s_gg += w * dg * dg
+                s_oo += w * do * do
+                s_go += w * dg * do
+                for c in range(n_ch):
+                    y = pys[c, yy, xx]
+                    acc[0, c] += w * y
+                    acc[1, c] += w * dg * y
+                    acc[2, c] += w * do * y
+            sums[0, i, j] = s_w
+            sums[1, i, j] = s_g
+            sums[2, i, j] = s_o
+            sums[3, i, j] = s_gg
+            sums[4, i, j] = s_oo
+            sums[5, i, j] = s_go
+            bound = 0.01 * max(s_w, 1e-30)
+            for c in range(n_ch):
+                for m in range(3):
+                    ysums[m, c, i, j] = acc[m, c]
+                least = np.inf
+                most = 0.0
+                for k in range(n_win):
+                    if weights[k, i, j] > bound:
+                        y = pys[c, r + offsets[k, 0] + i, r + offsets[k, 1] + j]
+                        least = min(least, y)
+                        most = max(most, y)
+                lo[c, i, j] = least
+                hi[c, i, j] = most
+    return sums, ysums, lo, hi
 
 
 @njit(cache=True, parallel=True)

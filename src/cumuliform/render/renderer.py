@@ -947,11 +947,7 @@ def _local_fits(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray
     ys = [np.asarray(c, dtype=np.float64) for c in channels]
     pa, px, pz, pv, pn = (np.pad(q, r) for q in (a, x, z, np.asarray(value, dtype=np.float64),
                                                  np.asarray(noise, dtype=np.float64)))
-    pys = [np.pad(y, r) for y in ys]
-    windows, weights = [], []
-    # weighted sums of 1, the offsets (guide: g, opacity: o) from the cell's own, their products, and the values
-    s_w, s_g, s_o, s_gg, s_oo, s_go = (np.zeros((rows, cols)) for _ in range(6))
-    s_y, s_gy, s_oy = ([np.zeros((rows, cols)) for _ in ys] for _ in range(3))
+    weights, offsets = [], []
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
             window = (slice(r + dy, r + dy + rows), slice(r + dx, r + dx + cols))
@@ -962,22 +958,13 @@ def _local_fits(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray
                                / (kappa**2 * (pn[window] + noise) + 1e-30))
             else:
                 own = w
-            dg = px[window] - x
-            do = pa[window] - a
-            s_w += w
-            s_g += w * dg
-            s_o += w * do
-            s_gg += w * dg * dg
-            s_oo += w * do * do
-            s_go += w * dg * do
-            for c, py in enumerate(pys):
-                s_y[c] += w * py[window]
-                s_gy[c] += w * dg * py[window]
-                s_oy[c] += w * do * py[window]
-            windows.append(window)
             weights.append(w)
+            offsets.append((dy, dx))
+    # weighted sums of 1, the offsets (guide: g, opacity: o) from the cell's own, their products, and the values;
+    # the bounds of the values combined (weights over 1 % of the window's)
+    (s_w, s_g, s_o, s_gg, s_oo, s_go), (s_y, s_gy, s_oy), lows, highs = kernels.window_sums(
+        np.stack(weights), np.array(offsets, dtype=np.int64), pa, px, np.stack([np.pad(y, r) for y in ys]), r)
     total = np.maximum(s_w, 1e-30)
-    combined = [w > 0.01 * total for w in weights]  # the neighbours whose values bound the fit, every channel's
     mean_g, mean_o = s_g / total, s_o / total
     # the 2 x 2 normal equations of the slopes: covariances, each diagonal plus its ridge (the guide's also its
     # leverage)
@@ -991,16 +978,13 @@ def _local_fits(channels: list[np.ndarray], alpha: np.ndarray, guide: np.ndarray
     d_slope_o = q * (c_go * mean_g - c_gg * mean_o) / det
     hat = np.where(s_w > 1e-9, q - d_slope_g * mean_g - d_slope_o * mean_o, 1.0)
     out = []
-    for c, py in enumerate(pys):
+    for c in range(len(ys)):
         mean_y = s_y[c] / total
         b_g = s_gy[c] / total - mean_g * mean_y
         b_o = s_oy[c] / total - mean_o * mean_y
         slope_g = (c_oo * b_g - c_go * b_o) / det
         slope_o = (c_gg * b_o - c_go * b_g) / det
-        lo, hi = np.full((rows, cols), np.inf), np.zeros((rows, cols))
-        for window, counts in zip(windows, combined):
-            lo = np.where(counts, np.minimum(lo, py[window]), lo)
-            hi = np.where(counts, np.maximum(hi, py[window]), hi)
+        lo, hi = lows[c], highs[c]
         fit = np.clip(mean_y - slope_g * mean_g - slope_o * mean_o, np.minimum(lo, hi), hi)
         out.append(np.where(s_w > 1e-9, fit, 0.0).astype(np.float32))
     return out, hat
