@@ -820,29 +820,8 @@ def _cell_sums(paths: np.ndarray, cell: np.ndarray, shape: tuple[int, int], sun_
     squares of v = ``sun_weight`` x sun + the sky's mean (what the adaptive pass allocates by), 5 the sun's
     second order alone (s), 6 the squares of ``sun_weight`` x s, 7 the squares of v - ``sun_weight`` x s (the
     orders from the third on and the sky), 8 the weight window's importance at the second vertex, 9 the number
-    of paths that had one, 10 the number of paths whose camera ray collided."""
-    S = scatter
-    cells = shape[0] * shape[1]
-    out = np.empty((cells, 11))
-
-    def add(channel: int, values: np.ndarray) -> None:
-        out[:, channel] = np.bincount(cell, values, minlength=cells)
-
-    for channel, field in enumerate((S.PATH_SUN, S.PATH_SKY, S.PATH_SKY + 1, S.PATH_SKY + 2)):
-        add(channel, paths[:, field])
-    v = sun_weight * paths[:, S.PATH_SUN].astype(np.float64) + paths[:, S.PATH_SKY:S.PATH_SKY + 3].mean(
-        axis=1, dtype=np.float64)
-    add(4, v * v)
-    add(5, paths[:, S.PATH_SECOND])
-    second = sun_weight * paths[:, S.PATH_SECOND]
-    v -= second
-    add(7, v * v)
-    add(6, second.astype(np.float64) ** 2)
-    had = paths[:, S.PATH_IMPORTANCE] >= 0.0
-    add(8, np.where(had, paths[:, S.PATH_IMPORTANCE], 0.0))
-    add(9, had)
-    add(10, paths[:, S.PATH_HIT])
-    return out.reshape(*shape, 11)
+    of paths that had one, 10 the number of paths whose camera ray collided (compiled: ``scatter.cell_sums``)."""
+    return scatter.cell_sums(paths, cell, shape[0] * shape[1], sun_weight).reshape(*shape, 11)
 
 
 ADAPTIVE_PILOT = 0.15

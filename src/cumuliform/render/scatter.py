@@ -65,7 +65,7 @@ from cumuliform.render.jit import njit_inlined
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _sigma_at, box_interval, brick_exit,
                                        spread_stride, sun_depth_at)
 
-__all__ = ["brick_majorant", "delta_m", "ms_kernel", "MS_BRICK", "PATH_FIELDS"]
+__all__ = ["brick_majorant", "cell_sums", "delta_m", "ms_kernel", "MS_BRICK", "PATH_FIELDS"]
 
 MS_BRICK = 2
 """Edge (voxels) of the bricks whose majorants bound delta tracking. In thick clouds a brick that spans both the
@@ -643,6 +643,38 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
     rec[PATH_SKY + 2] = sky_b
     rec[PATH_IMPORTANCE] = importance
     return state
+
+
+@njit(cache=True)
+def cell_sums(paths, cell, cells, sun_weight):
+    """float64 (cells, 11): ``renderer._cell_sums``'s sums over each cell's records, in one pass over them in
+    order: the float64 sums ``np.bincount`` takes (the same bits), with each record's values computed as numpy
+    computed them (its second order times ``sun_weight`` in float32). 11 bincounts took 50-65 ms of fig5's frame."""
+    out = np.zeros((cells, 11))
+    weight32 = np.float32(sun_weight)
+    for i in range(paths.shape[0]):
+        rec = paths[i]
+        c = cell[i]
+        out[c, 0] += np.float64(rec[PATH_SUN])
+        out[c, 1] += np.float64(rec[PATH_SKY])
+        out[c, 2] += np.float64(rec[PATH_SKY + 1])
+        out[c, 3] += np.float64(rec[PATH_SKY + 2])
+        v = sun_weight * np.float64(rec[PATH_SUN]) + (np.float64(rec[PATH_SKY]) + np.float64(rec[PATH_SKY + 1])
+                                                       + np.float64(rec[PATH_SKY + 2])) / 3.0
+        out[c, 4] += v * v
+        out[c, 5] += np.float64(rec[PATH_SECOND])
+        second = np.float64(weight32 * rec[PATH_SECOND])
+        v -= second
+        out[c, 7] += v * v
+        out[c, 6] += second * second
+        if rec[PATH_IMPORTANCE] >= 0.0:
+            out[c, 8] += np.float64(rec[PATH_IMPORTANCE])
+            out[c, 9] += 1.0
+        else:
+            out[c, 8] += 0.0
+            out[c, 9] += 0.0
+        out[c, 10] += np.float64(rec[PATH_HIT])
+    return out
 
 
 @njit(cache=True, fastmath=True, parallel=True)
