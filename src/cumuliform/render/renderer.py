@@ -795,23 +795,14 @@ def _pool_third_vertex(paths: np.ndarray, origin: np.ndarray, h: float) -> None:
     at = (paths[has, S.PATH_X3:S.PATH_X3 + 3].astype(np.float64) - origin) / h
 
     def cubes(edge: float) -> tuple[np.ndarray, int]:
-        ijk = np.floor(at / edge).astype(np.int64)
-        ijk -= ijk.min(axis=0)
-        span = ijk.max(axis=0) + 1
-        keys = (ijk[:, 2] * span[1] + ijk[:, 1]) * span[0] + ijk[:, 0]
-        unique, index = np.unique(keys, return_inverse=True)
+        unique, index = np.unique(scatter.cube_keys(at, edge), return_inverse=True)
         return index, unique.size
 
     index, count = cubes(1.0)
     edge = max(1.0, (POOL_PATHS * count / has.size) ** (1.0 / 3.0))
     if edge > 1.0:
         index, count = cubes(edge)
-    share = paths[has, S.PATH_WEIGHT3].astype(np.float64) * paths[has, S.PATH_IMPORTANCE3]
-    total_share = np.bincount(index, share, minlength=count)
-    for field, tail in ((S.PATH_SUN, S.PATH_TAIL_SUN), *((S.PATH_SKY + c, S.PATH_TAIL_SKY + c) for c in range(3))):
-        own = paths[has, tail].astype(np.float64)
-        pooled = share * (np.bincount(index, own, minlength=count) / total_share)[index]
-        paths[has, field] += (pooled - own).astype(np.float32)
+    scatter.pool_tails(paths, has, index.reshape(-1), count)
 
 
 def _cell_sums(paths: np.ndarray, cell: np.ndarray, shape: tuple[int, int], sun_weight: float) -> np.ndarray:

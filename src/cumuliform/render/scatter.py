@@ -65,7 +65,7 @@ from cumuliform.render.jit import njit_inlined
 from cumuliform.render.kernels import (_axis, _bilinear_plane, _hg, _sigma_at, box_interval, brick_exit,
                                        spread_stride, sun_depth_at)
 
-__all__ = ["brick_majorant", "cell_sums", "delta_m", "ms_kernel", "MS_BRICK", "PATH_FIELDS"]
+__all__ = ["brick_majorant", "cell_sums", "delta_m", "ms_kernel", "cube_keys", "pool_tails", "MS_BRICK", "PATH_FIELDS"]
 
 MS_BRICK = 2
 """Edge (voxels) of the bricks whose majorants bound delta tracking. In thick clouds a brick that spans both the
@@ -643,6 +643,54 @@ def _ms_path(ox, oy, oz, dx, dy, dz, state, density, scale, maj, clear, brick, o
     rec[PATH_SKY + 2] = sky_b
     rec[PATH_IMPORTANCE] = importance
     return state
+
+
+@njit(cache=True)
+def cube_keys(at, edge):
+    """One integer per point of ``at`` (n, 3) (voxel units): the cube of edge ``edge`` it lies in, numbered x
+    fastest over the cubes the points span (``renderer._pool_third_vertex``; numpy's floors, minima and maxima
+    over the three columns took 20-30 ms of fig5's frame)."""
+    n = at.shape[0]
+    ijk = np.empty((n, 3), dtype=np.int64)
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    for i in range(n):
+        for a in range(3):
+            v = np.int64(math.floor(at[i, a] / edge))
+            ijk[i, a] = v
+            lo[a] = min(lo[a], v)
+            hi[a] = max(hi[a], v)
+    span0 = hi[0] - lo[0] + 1
+    span1 = hi[1] - lo[1] + 1
+    keys = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        keys[i] = ((ijk[i, 2] - lo[2]) * span1 + (ijk[i, 1] - lo[1])) * span0 + (ijk[i, 0] - lo[0])
+    return keys
+
+
+@njit(cache=True)
+def pool_tails(paths, has, index, count):
+    """``renderer._pool_third_vertex``'s sharing, in place: the records ``has`` (their third vertices in cubes
+    ``index``, ``count`` cubes) each take their cube's tails of the sun and the sky (``PATH_TAIL_*``) in proportion
+    to their share (weight leaving the vertex times the importance there) in place of their own. In the order
+    numpy took it, the cubes' sums ``np.bincount``'s (the same bits): five bincounts and the fancy indexing around
+    them took 40-50 ms of fig5's frame."""
+    share = np.empty(has.size)
+    total = np.zeros(count)
+    for i in range(has.size):
+        share[i] = np.float64(paths[has[i], PATH_WEIGHT3]) * np.float64(paths[has[i], PATH_IMPORTANCE3])
+        total[index[i]] += share[i]
+    sums = np.empty(count)
+    for m in range(4):
+        field = PATH_SUN if m == 0 else PATH_SKY + m - 1
+        tail = PATH_TAIL_SUN if m == 0 else PATH_TAIL_SKY + m - 1
+        sums[:] = 0.0
+        for i in range(has.size):
+            sums[index[i]] += np.float64(paths[has[i], tail])
+        for i in range(has.size):
+            c = index[i]
+            own = np.float64(paths[has[i], tail])
+            paths[has[i], field] += np.float32(share[i] * (sums[c] / total[c]) - own)
 
 
 @njit(cache=True)
