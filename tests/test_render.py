@@ -650,13 +650,17 @@ def test_brick_majorant_bounds_every_trilinear_sample_in_its_brick():
 
 @pytest.mark.parametrize("shape", [(24, 28, 32), (17, 23, 9), (1, 5, 40)])
 def test_brick_maxima_pooled_from_small_bricks_are_those_of_the_voxels(shape):
-    """One pass over the voxels for the render's three brick sizes: pooled maxima equal direct ones, bytes."""
+    """One pass over the voxels for the render's three brick sizes: pooled maxima equal direct ones, bytes, and
+    each brick's is the largest of its voxels."""
     rng = np.random.default_rng(3)
     d = np.where(rng.uniform(size=shape) < 0.05, rng.uniform(size=shape), 0.0).astype(np.float32)
     maxima = kernels.brick_maxima(d, (2, 8, 2, 3))
     assert sorted(maxima) == [2, 3, 8]
     for brick, got in maxima.items():
         assert got.dtype == np.float32 and np.array_equal(got, kernels.brick_max(d, brick))
+        for index in np.ndindex(got.shape):  # the voxels [bB, (b+1)B] of each axis, one by one
+            footprint = tuple(slice(b * brick, (b + 1) * brick + 1) for b in index)
+            assert got[index] == d[footprint].max()
 
 
 def test_brick_clearance_is_the_chebyshev_distance_to_the_nearest_occupied_brick():
