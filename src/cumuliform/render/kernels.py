@@ -24,6 +24,9 @@ Kernels:
   those of ``SUN_BRICK``; ``brick_clearance`` says how far a ray may jump.
 * ``below_radiance``: per grid column, the radiance reaching cloud bases from below (lit ground, or sky).
 * ``render_kernel``: the camera ray march (``_trace`` per ray), parallel over image rows.
+* ``permuted``, ``neighbour_contrast``, ``upsampled_by_opacity``, ``add_tinted``, ``window_sums``: the renderer's
+  array steps around them (the sweep's layout, the anti-aliasing's contrast, the path tracer's cells made the
+  frame's, its filter's sums), parallel, with numpy's results to the bit where numpy did them before.
 
 Lighting comes in two models. *Uniform*: one sky radiance from every direction, a white sun, a flat ground colour.
 *Physical* (``physical`` true; the tables of ``cumuliform.render.sky``): the sun's irradiance and the skylight
