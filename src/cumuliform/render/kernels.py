@@ -50,7 +50,7 @@ from cumuliform.render.jit import njit_inlined
 __all__ = [
     "BRICK", "sweep_optical_depth", "column_optical_depth", "march_optical_depth", "below_radiance", "render_kernel",
     "box_interval", "brick_clearance", "brick_exit", "brick_max", "brick_maxima", "occupied", "sun_depth_at",
-    "neighbour_contrast", "spread_stride", "upsampled_by_opacity", "add_tinted", "window_sums",
+    "neighbour_contrast", "spread_stride", "permuted", "upsampled_by_opacity", "add_tinted", "window_sums",
 ]
 
 BRICK = 8

@@ -328,8 +328,8 @@ def sun_optical_depth(density: np.ndarray, grid: object, direction: object,
     _, h = grid_frame(grid, d.shape)
     direction = Sun(direction=direction).direction
     k = as_real("extinction_per_qc", extinction_per_qc, 0.0, 1e9)
-    tau, perm, _, _ = _sweep(d, k, h, direction)
-    return np.ascontiguousarray(np.transpose(tau, np.argsort(perm)))
+    tau, _, iperm, _ = _sweep(d, k, h, direction)
+    return kernels.permuted(tau, iperm)
 
 
 class _Threads:

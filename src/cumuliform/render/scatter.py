@@ -718,9 +718,6 @@ def cell_sums(paths, cell, cells, sun_weight):
         if rec[PATH_IMPORTANCE] >= 0.0:
             out[c, 8] += np.float64(rec[PATH_IMPORTANCE])
             out[c, 9] += 1.0
-        else:
-            out[c, 8] += 0.0
-            out[c, 9] += 0.0
         out[c, 10] += np.float64(rec[PATH_HIT])
     return out
 
