@@ -683,7 +683,7 @@ def _path_traced(d: np.ndarray, k: float, maxima: np.ndarray, clear: np.ndarray,
                                                                   settings.g_back, settings.back_weight)
     else:  # the unscaled medium: every vertex exact
         f, albedo_s, g_forward_s, back_weight_s = 1.0, settings.albedo, settings.g_forward, settings.back_weight
-    maj = scatter.brick_majorant(maxima, k)  # maxima: kernels.brick_max of bricks of scatter.MS_BRICK
+    maj = scatter.brick_majorant(maxima, k)
     forward, right, true_up = camera.basis()
 
     def trace(samples: np.ndarray, stream: int, paths: np.ndarray) -> None:
