@@ -174,8 +174,23 @@ def _bases_kernel(heights, water, counts, samples, cloudy):
                 z[m] = heights[f0, i] + w * (heights[f1, i] - heights[f0, i])
                 m += 1
         if m:
-            bases[k] = np.percentile(z[:m], 1.0)
+            bases[k] = _percentile(z[:m], 1.0)
     return bases
+
+
+@njit(cache=True, inline="always")
+def _percentile(values, q):
+    """``np.percentile(values, q)`` for finite values and 0 <= q < 100, the same bits, sorting ``values`` in place:
+    Numba's own ``np.percentile`` took about 25 s to compile, a quarter of the mapping's compile time."""
+    n = values.size
+    if n == 1:
+        return values[0]
+    values.sort()
+    rank = 1 + (n - 1) * (q / 100.0)
+    below = math.floor(rank)
+    t = rank - below
+    k = int(below - 1)
+    return values[k] * (1 - t) + values[k + 1] * t
 
 
 def _source_candidates(primitive: PrimitiveSet, frame: int) -> np.ndarray:
