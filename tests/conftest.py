@@ -1,3 +1,5 @@
+import os
+
 import pytest
 
 _SLOW_MODULES = {"test_cluster.py", "test_primitive_simulation.py", "test_render_mitsuba.py"}
@@ -19,13 +21,18 @@ def pytest_collection_modifyitems(items):
 
 @pytest.fixture(scope="session")
 def _session_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache")
+    """One cache per test run: pytest-xdist's workers share their run's temp folder, so a primitive one worker
+    simulates, the others read (``cached_primitive`` makes them wait while it is built)."""
+    root = tmp_path_factory.getbasetemp()
+    cache = (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "cache"
+    cache.mkdir(exist_ok=True)
+    return cache
 
 
 @pytest.fixture(autouse=True)
 def _private_cache(_session_cache, monkeypatch):
     """Tests never touch the user's real cache directory; they share one of their own, so each primitive (the
-    species' take tens of seconds) is simulated once per test session."""
+    species' take tens of seconds) is simulated once per test run."""
     monkeypatch.setenv("CUMULIFORM_CACHE_DIR", str(_session_cache))
 
 
@@ -36,11 +43,13 @@ def empty_cache(tmp_path, monkeypatch):
 
 
 @pytest.fixture(scope="session")
-def default_primitive_set():
-    """The default primitive (paper Figure 2), simulated once per test session (about 10-15 s)."""
-    from cumuliform.primitive.simulate import simulate_primitive
+def default_primitive_set(_session_cache):
+    """The default primitive (paper Figure 2), simulated once per test run (about 15-40 s), read by the others."""
+    from cumuliform.primitive.cache import CACHE_ENV, cached_primitive
 
-    return simulate_primitive()
+    with pytest.MonkeyPatch.context() as env:
+        env.setenv(CACHE_ENV, str(_session_cache))
+        return cached_primitive()[0]
 
 
 @pytest.fixture

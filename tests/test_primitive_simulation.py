@@ -123,6 +123,37 @@ def test_cache_builds_once_and_rebuilds_a_damaged_file(empty_cache):
     np.testing.assert_array_equal(first.positions, repaired.positions)
 
 
+CACHE_USER = """
+import sys
+from cumuliform.primitive.cache import cached_primitive
+from cumuliform.primitive.params import PrimitiveParams
+print("ready", flush=True)
+primitive, _, built = cached_primitive(PrimitiveParams(particles=300, frames=6))
+print(built, int(primitive.counts()[-1]), flush=True)
+"""
+
+
+def test_processes_asking_for_one_set_at_once_build_it_once(empty_cache):
+    """Two processes wait at the cache's lock (held here until both are there), then one builds, one reads."""
+    import subprocess
+    import sys
+    import time
+
+    from cumuliform.atomic import file_lock
+
+    path = cache_path(PrimitiveParams(particles=300, frames=6))
+    with file_lock(path.with_name(f".{path.name}.lock")):
+        users = [subprocess.Popen([sys.executable, "-c", CACHE_USER], stdout=subprocess.PIPE, text=True)
+                 for _ in range(2)]
+        assert [user.stdout.readline() for user in users] == ["ready\n"] * 2
+        time.sleep(0.5)  # both are now blocked on the lock, neither has found a file
+        assert not path.exists()
+    said = sorted(user.communicate(timeout=300)[0].split() for user in users)
+    assert [user.returncode for user in users] == [0, 0]
+    assert [words[0] for words in said] == ["False", "True"]  # built once, read once
+    assert said[0][1] == said[1][1] == str(cached_primitive(PrimitiveParams(particles=300, frames=6))[0].counts()[-1])
+
+
 def test_cache_key_depends_on_every_parameter():
     assert cache_path(PrimitiveParams()) != cache_path(PrimitiveParams(seed=2))
     assert cache_path(PrimitiveParams()) != cache_path(PrimitiveParams(viscosity_m2_s=10.0))

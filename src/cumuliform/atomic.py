@@ -64,6 +64,27 @@ def atomic_path(path: str | os.PathLike[str], suffix: str | None = None) -> Iter
 
 
 @contextmanager
+def file_lock(path: str | os.PathLike[str], wait: bool = True) -> Iterator[int]:
+    """Hold an exclusive OS lock on ``path`` (created, with its folder, if missing) for the block; yields its file
+    descriptor. The system drops the lock when the process dies, SIGKILL included, so a killed process never
+    leaves it held. ``wait=False``: BlockingIOError at once where another process holds it. Without POSIX locks
+    (Windows) nothing is locked. The lock file stays afterwards (removing it would race with the next holder)."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(target, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            import fcntl
+        except ImportError:
+            fcntl = None
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        yield fd
+    finally:
+        os.close(fd)
+
+
+@contextmanager
 def atomic_output(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     """Yield a binary file that replaces ``path`` only when the block finishes without an exception.
 

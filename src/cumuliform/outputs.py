@@ -16,11 +16,12 @@ import json
 import os
 import re
 from collections.abc import Mapping
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cumuliform.atomic import atomic_output, save_json
+from cumuliform.atomic import atomic_output, file_lock, save_json
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
@@ -54,37 +55,27 @@ def sweep_temp_files(folder: Path) -> list[Path]:
 
 
 class OutputLock:
-    """An exclusive lock on an output folder for the life of a run (an OS file lock: the system drops it when the
-    process dies, SIGKILL included, so a killed run never leaves the folder locked)."""
+    """An exclusive lock on an output folder for the life of a run (``atomic.file_lock``: a killed run never leaves
+    the folder locked)."""
 
     def __init__(self, folder: Path) -> None:
         self.path = folder / LOCK_NAME
-        self._fd: int | None = None
+        self._held = ExitStack()
 
     def __enter__(self) -> "OutputLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
         try:
-            import fcntl
-        except ImportError:  # no POSIX locks (Windows): one run per folder is then up to the user
-            self._fd = fd
-            return self
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fd = self._held.enter_context(file_lock(self.path, wait=False))
         except BlockingIOError:
-            holder = os.read(fd, 64).decode(errors="replace").strip() or "another process"
-            os.close(fd)
+            with open(self.path, "rb") as f:
+                holder = f.read(64).decode(errors="replace").strip() or "another process"
             raise OutputFolderError(f"{self.path.parent}: another cumuliform run (pid {holder}) is writing to this "
                                     "folder; wait for it or choose another --out") from None
         os.ftruncate(fd, 0)
         os.write(fd, str(os.getpid()).encode())
-        self._fd = fd
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing releases the lock; the empty lock file stays (removing it would race)
-            self._fd = None
+        self._held.close()
 
 
 @dataclass

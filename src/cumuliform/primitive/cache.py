@@ -7,6 +7,8 @@ from pathlib import Path
 
 import platformdirs
 
+from cumuliform.atomic import file_lock
+
 from .fileformat import FORMAT_VERSION, SUFFIX, PrimitiveFileError, read_primitive, write_primitive
 from .params import PrimitiveParams
 from .primitive_set import PrimitiveSet
@@ -31,13 +33,16 @@ def cached_primitive(params: PrimitiveParams | None = None, progress: Progress |
     """The primitive set for ``params`` (default: paper Figure 2), building and caching it on first use.
 
     Returns (primitive, path of the cached file, whether it was built now). A damaged cache file is rebuilt.
+    Processes that want the same set at once build it once: the others wait for it under a lock file beside it
+    (two runs or a run and the preview started together on a fresh install; the test suite's workers).
     """
     params = params or PrimitiveParams()
     path = cache_path(params)
-    if path.exists() and not rebuild:
-        try:
-            return read_primitive(path), path, False
-        except PrimitiveFileError:
-            pass
-    write_primitive(path, simulate_primitive(params, progress))
-    return read_primitive(path), path, True
+    with file_lock(path.with_name(f".{path.name}.lock")):
+        if path.exists() and not rebuild:
+            try:
+                return read_primitive(path), path, False
+            except PrimitiveFileError:
+                pass
+        write_primitive(path, simulate_primitive(params, progress))
+        return read_primitive(path), path, True
