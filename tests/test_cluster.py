@@ -86,12 +86,18 @@ sys.exit(main(sys.argv[3:]))
 """
 
 
+KILLED_RUN = [*RUN, "--every", "20", "--shading", "paper"]
+"""The runs to kill: 6 frames (335 ... 415 and 420), shaded as the paper does, which takes a twentieth of the time
+of the path tracer and writes the same files; which writes die is what the test is about."""
+
+
 def test_runs_killed_mid_write_resume_to_the_uninterrupted_bytes(tmp_path, cached_default_primitive):
     """Five runs into one folder, each killed by SIGKILL in the middle of one of its file writes (chosen, not
     timed: the verdict does not depend on the machine's speed), then a run to the end."""
     def run(kill_at: int, out: Path) -> tuple[int, int]:
         counter = tmp_path / "writes"
-        done = subprocess.run([sys.executable, "-c", KILLER, str(kill_at), str(counter), *RUN, "--out", str(out)])
+        done = subprocess.run([sys.executable, "-c", KILLER, str(kill_at), str(counter), *KILLED_RUN, "--out",
+                               str(out)])
         return done.returncode, int(counter.read_text())
 
     reference = tmp_path / "reference"
@@ -111,7 +117,7 @@ def test_runs_killed_mid_write_resume_to_the_uninterrupted_bytes(tmp_path, cache
     assert outputs(out) == expected
     assert temp_files(out) == []
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["render"]["resumed"] + stats["render"]["rendered_now"] == stats["render"]["frames"] == FRAMES
+    assert stats["render"]["resumed"] + stats["render"]["rendered_now"] == stats["render"]["frames"] == 6
     assert stats["render"]["resumed"] > 0  # the killed runs had finished frames
 
 
