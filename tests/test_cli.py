@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 from PIL import Image
@@ -82,15 +83,17 @@ def test_report_refuses_an_unknown_preset_before_running_any(tmp_path, capsys):
 
 
 def test_simulate_command_writes_stats_and_pictures(tmp_path, cached_default_primitive):
+    """On the tests' tiny scene (the presets' counts against Table 1 are test_hybrid.py's)."""
     out = tmp_path / "sim"
-    assert main(["simulate", "fig6", "--out", str(out), "--quiet"]) == 0
+    tiny = Path(__file__).parent / "scenes" / "tiny.toml"
+    assert main(["simulate", str(tiny), "--out", str(out), "--quiet"]) == 0
     stats = json.loads((out / "stats.json").read_text())
     for key in ("preset", "steps", "cloud_particles", "cloud_particles_per_level", "copies_per_level",
                 "condensation_particles", "timings_s", "peak_rss_bytes"):
         assert key in stats
-    assert stats["preset"] == "fig6" and stats["steps"] == 491
-    assert stats["cloud_particles"] == sum(stats["cloud_particles_per_level"])
-    assert abs(stats["cloud_particles"] / 492_646 - 1) < 0.25
+    assert stats["preset"] == "tiny" and stats["steps"] == 420
+    assert stats["cloud_particles"] == sum(stats["cloud_particles_per_level"]) > 0
+    assert len(stats["cloud_particles_per_level"]) == 3  # its max_level
     assert {"atmosphere", "genealogy", "cloud_particles_all_steps"} <= set(stats["timings_s"])
     for picture in ("density_map.png", "counts.png"):
         image = np.asarray(Image.open(out / picture).convert("L"), np.float64)
