@@ -22,7 +22,6 @@ from typing import Literal
 
 import numpy as np
 from numba import njit, prange
-from numba.typed import List as NumbaList
 
 from cumuliform.atmosphere import VapourRecord
 from cumuliform.cloudstep import CloudStep, StepBuffers
@@ -338,22 +337,15 @@ class PrimitiveLibrary:
             raise ValueError(f"the primitives' frame dts differ ({sorted(dts)} s): the copies share one clock")
         self.frame_dt_s = self.frames[0].frame_dt_s
         self._peaks: list[np.ndarray | None] = [None] * len(self.frames)
-        self._kernel_lists: tuple[NumbaList, NumbaList] | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getstate__(self) -> dict:
-        # Numba lists hold native memory that does not pickle (Dask ships the library to its workers): each
-        # process builds its own on first use
-        return {**self.__dict__, "_kernel_lists": None}
-
-    def kernel_lists(self) -> tuple[NumbaList, NumbaList]:
-        """Every species' positions and rise as Numba lists, so one kernel launch maps the copies of all."""
-        if self._kernel_lists is None:
-            self._kernel_lists = (_typed_list([f.positions for f in self.frames]),
-                                  _typed_list([f.rise for f in self.frames]))
-        return self._kernel_lists
+    def kernel_arrays(self) -> tuple[tuple[np.ndarray, ...], tuple[np.ndarray, ...]]:
+        """Every species' positions and rise, so one kernel launch maps the copies of all: tuples, which the kernel
+        indexes by species; not Numba's typed lists, which compile their own methods in every process (3.9 s of each
+        run's start, and of each Dask worker's)."""
+        return tuple(np.asarray(f.positions) for f in self.frames), tuple(np.asarray(f.rise) for f in self.frames)
 
     def groups(self, species: np.ndarray):
         """(species index, its primitive, the positions in ``species`` of its copies) for every species present."""
@@ -427,13 +419,6 @@ class PrimitiveLibrary:
             self._peaks[k] = np.array([np.nanmax(water[f], initial=0.0) for f in range(water.shape[0])],
                                       np.float32)
         return self._peaks[k]
-
-
-def _typed_list(arrays: list[np.ndarray]) -> NumbaList:
-    out = NumbaList()
-    for array in arrays:
-        out.append(np.asarray(array))
-    return out
 
 
 def as_library(primitives: PrimitiveLibrary | PrimitiveFrames) -> PrimitiveLibrary:
@@ -806,8 +791,8 @@ class CloudMapper:
         size = g.size[copies]
         below = below_base_scale(size, sources[:, 2], anchors[:, 2]).astype(np.float32)
         lean = library.lean(self.record.wind, species, size, g.speed[copies], sources[:, 2]).astype(np.float32)
-        positions_list, rise_list = library.kernel_lists()
-        _map_copies(positions_list, species, f0, f1, w, counts, offsets, sources, size, anchors, below, rise_list,
+        positions_of, rises_of = library.kernel_arrays()
+        _map_copies(positions_of, species, f0, f1, w, counts, offsets, sources, size, anchors, below, rises_of,
                     lean, out)
         fields = {name: self._field_source(name, name == "cloud_water") for name in ("cloud_water", "temperature")
                   if all(getattr(frames, name) is not None for frames in library.frames)}
