@@ -53,6 +53,37 @@ def variant():
     return choose_variant()
 
 
+def test_the_fastest_variant_that_renders_is_chosen(monkeypatch, tmp_path):
+    """CUDA where a driver is and a child renders with it, else LLVM 16+ named by DRJIT_LIBLLVM_PATH, else scalar;
+    a probe that fails (a broken backend aborts the child) falls through to the next."""
+    from cumuliform.render import mitsuba_reference as ref
+
+    llvm19, llvm15 = tmp_path / "libLLVM.so.19.1", tmp_path / "libLLVM-15.so"
+    llvm19.touch()
+    llvm15.touch()
+    renders = set()
+    monkeypatch.setattr(ref, "_renders_with", lambda variant: variant in renders)
+
+    def chosen(driver, llvm_path, works):
+        monkeypatch.setattr(ref, "_has_nvidia_driver", lambda: driver)
+        monkeypatch.setenv("DRJIT_LIBLLVM_PATH", str(llvm_path))
+        renders.clear()
+        renders.update(works)
+        ref.choose_variant.cache_clear()
+        return ref.choose_variant()
+
+    both = {"cuda_ad_rgb", "llvm_ad_rgb"}
+    try:
+        assert chosen(True, llvm19, both) == "cuda_ad_rgb"
+        assert chosen(False, llvm19, both) == "llvm_ad_rgb"
+        assert chosen(True, llvm19, {"llvm_ad_rgb"}) == "llvm_ad_rgb"  # the CUDA probe failed
+        assert chosen(False, llvm19, set()) == "scalar_rgb"  # the LLVM probe failed
+        assert chosen(False, tmp_path / "missing" / "libLLVM.so.19.1", both) == "scalar_rgb"
+        assert chosen(False, llvm15, both) == "scalar_rgb"  # LLVM 15 aborts inside Mitsuba
+    finally:
+        ref.choose_variant.cache_clear()  # the other tests probe this machine
+
+
 def _halves(scene, camera, variant, max_depth, spp, settings):
     return tuple(
         render_mitsuba(scene.density, scene.grid, camera, scene.sun, settings, max_depth=max_depth, spp=spp, seed=seed,

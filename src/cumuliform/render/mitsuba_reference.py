@@ -22,12 +22,16 @@ sun disk: the sun stays the ``directional`` emitter, its irradiance the atmosphe
 and the ground a diffuse rectangle whose reflectance is the albedo or the ground texture (a repeating
 ``bitmap``). Mitsuba has no haze between the camera and the scene (no aerial perspective) and no sun disk.
 
-Variant: ``llvm_ad_rgb`` only when ``DRJIT_LIBLLVM_PATH`` names an LLVM 16+ library that a child process can load
-and render with (LLVM 15 aborts inside Mitsuba, which would kill the caller), else ``scalar_rgb``.
+Variant (``choose_variant``, once per process): ``cuda_ad_rgb`` where an NVIDIA driver is installed and a child
+process renders with it (minutes for the thick clouds' clean references, where 2 CPU cores take hours); else
+``llvm_ad_rgb`` when ``DRJIT_LIBLLVM_PATH`` names an LLVM 16+ library that a child process can load and render with
+(LLVM 15 aborts inside Mitsuba, which would kill the caller); else ``scalar_rgb``.
 """
 
 from __future__ import annotations
 
+import ctypes.util
+import functools
 import os
 import re
 import subprocess
@@ -60,8 +64,9 @@ def sky_envmap(view: SkyView, width: int = ENVMAP_WIDTH) -> np.ndarray:
     return np.ascontiguousarray(view.radiance(world, sun_disk=False), dtype=np.float32)
 
 _PROBE = """
+import sys
 import mitsuba as mi
-mi.set_variant("llvm_ad_rgb")
+mi.set_variant(sys.argv[1])
 scene = mi.load_dict({"type": "scene", "integrator": {"type": "path"},
     "sensor": {"type": "perspective", "film": {"type": "hdrfilm", "width": 4, "height": 4}},
     "light": {"type": "constant"}})
@@ -69,17 +74,34 @@ print(float(mi.render(scene, spp=1).numpy().mean()) >= 0)
 """
 
 
+def _renders_with(variant: str) -> bool:
+    """Whether a child process renders a tiny scene with ``variant`` (a broken backend aborts the child, not us)."""
+    try:
+        done = subprocess.run([sys.executable, "-c", _PROBE, variant], capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return done.returncode == 0 and done.stdout.strip().endswith("True")
+
+
+def _has_nvidia_driver() -> bool:
+    """An NVIDIA kernel driver (Linux) or CUDA's driver library (elsewhere): where a CUDA probe is worth starting."""
+    if sys.platform.startswith("linux"):
+        return os.path.exists("/proc/driver/nvidia/version")
+    return ctypes.util.find_library("nvcuda" if sys.platform == "win32" else "cuda") is not None
+
+
+@functools.cache
 def choose_variant() -> str:
-    """``"llvm_ad_rgb"`` where it is known to work here (see the module docstring), else ``"scalar_rgb"``."""
+    """The fastest variant known to work here (see the module docstring): ``"cuda_ad_rgb"``, ``"llvm_ad_rgb"`` or
+    ``"scalar_rgb"``. Chosen once per process: each probe starts a Python that imports Mitsuba."""
+    if _has_nvidia_driver() and _renders_with("cuda_ad_rgb"):
+        return "cuda_ad_rgb"
     path = os.environ.get("DRJIT_LIBLLVM_PATH", "")
     match = re.search(r"libLLVM[-.]?(?:so\.)?(\d+)", os.path.basename(path))
-    if not path or not os.path.exists(path) or match is None or int(match.group(1)) < 16:
-        return "scalar_rgb"
-    try:
-        done = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired):
-        return "scalar_rgb"
-    return "llvm_ad_rgb" if done.returncode == 0 and done.stdout.strip().endswith("True") else "scalar_rgb"
+    if path and os.path.exists(path) and match is not None and int(match.group(1)) >= 16 \
+            and _renders_with("llvm_ad_rgb"):
+        return "llvm_ad_rgb"
+    return "scalar_rgb"
 
 
 def mitsuba_scene(
