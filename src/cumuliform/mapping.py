@@ -180,7 +180,7 @@ def _bases_kernel(heights, water, counts, samples, cloudy):
 @njit(cache=True, inline="always")
 def _percentile(values, q):
     """``np.percentile(values, q)`` for finite values and 0 <= q < 100, the same bits, sorting ``values`` in place:
-    Numba's own ``np.percentile`` took about 25 s to compile, a quarter of the mapping's compile time."""
+    Numba's own ``np.percentile`` took 25-30 s of the bases kernel's 32 s of compilation (now 10 s)."""
     n = values.size
     if n == 1:
         return values[0]
