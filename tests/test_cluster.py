@@ -15,7 +15,8 @@ from cumuliform.outputs import (TEMP_FILE, Manifest, OutputFolderError, OutputLo
                                 sha256_file, sweep_temp_files)
 
 TINY = str(Path(__file__).parent / "scenes" / "tiny.toml")
-RUN = ["run", TINY, "--every", "10", "--export", "vdb,npz", "--quiet", "--no-gif"]
+OPTIONS = ["--export", "vdb,npz", "--quiet", "--no-gif"]
+RUN = ["run", TINY, "--every", "10", *OPTIONS]
 FRAMES = 10
 """The tiny scene's frames at every 10th step: 335 ... 415, and its last step 420."""
 
@@ -86,9 +87,10 @@ sys.exit(main(sys.argv[3:]))
 """
 
 
-KILLED_RUN = [*RUN, "--every", "20", "--shading", "paper"]
-"""The runs to kill: 6 frames (335 ... 415 and 420), shaded as the paper does, which takes a twentieth of the time
-of the path tracer and writes the same files; which writes die is what the test is about."""
+KILLED_RUN = ["run", TINY, "--every", "20", "--shading", "paper", *OPTIONS]
+KILLED_FRAMES = 6
+"""The runs to kill: frames 335 ... 415 and 420, shaded as the paper does, which takes a twentieth of the time of
+the path tracer and writes the same files; which writes die is what the test is about."""
 
 
 def test_runs_killed_mid_write_resume_to_the_uninterrupted_bytes(tmp_path, cached_default_primitive):
@@ -117,7 +119,7 @@ def test_runs_killed_mid_write_resume_to_the_uninterrupted_bytes(tmp_path, cache
     assert outputs(out) == expected
     assert temp_files(out) == []
     stats = json.loads((out / "stats.json").read_text())
-    assert stats["render"]["resumed"] + stats["render"]["rendered_now"] == stats["render"]["frames"] == 6
+    assert stats["render"]["resumed"] + stats["render"]["rendered_now"] == stats["render"]["frames"] == KILLED_FRAMES
     assert stats["render"]["resumed"] > 0  # the killed runs had finished frames
 
 

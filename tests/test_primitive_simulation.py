@@ -1,9 +1,14 @@
 """The primitive set as a whole: determinism, growth like a cumulus, incompressibility, caching."""
 
+import subprocess
+import sys
+import time
+
 import numpy as np
 import pytest
 
-from cumuliform.primitive.cache import cache_path, cached_primitive
+from cumuliform.atomic import file_lock
+from cumuliform.primitive.cache import cache_lock_path, cache_path, cached_primitive
 from cumuliform.primitive.params import PrimitiveParams
 from cumuliform.primitive.primitive_set import growth_curves
 from cumuliform.primitive.simulate import (PrimitiveSimulation, disk_lattice, disk_lattice_size, emission_schedule,
@@ -135,14 +140,9 @@ print(built, int(primitive.counts()[-1]), flush=True)
 
 def test_processes_asking_for_one_set_at_once_build_it_once(empty_cache):
     """Two processes wait at the cache's lock (held here until both are there), then one builds, one reads."""
-    import subprocess
-    import sys
-    import time
-
-    from cumuliform.atomic import file_lock
-
-    path = cache_path(PrimitiveParams(particles=300, frames=6))
-    with file_lock(path.with_name(f".{path.name}.lock")):
+    params = PrimitiveParams(particles=300, frames=6)  # CACHE_USER's
+    path = cache_path(params)
+    with file_lock(cache_lock_path(params)):
         users = [subprocess.Popen([sys.executable, "-c", CACHE_USER], stdout=subprocess.PIPE, text=True)
                  for _ in range(2)]
         assert [user.stdout.readline() for user in users] == ["ready\n"] * 2
@@ -151,7 +151,7 @@ def test_processes_asking_for_one_set_at_once_build_it_once(empty_cache):
     said = sorted(user.communicate(timeout=300)[0].split() for user in users)
     assert [user.returncode for user in users] == [0, 0]
     assert [words[0] for words in said] == ["False", "True"]  # built once, read once
-    assert said[0][1] == said[1][1] == str(cached_primitive(PrimitiveParams(particles=300, frames=6))[0].counts()[-1])
+    assert said[0][1] == said[1][1] == str(cached_primitive(params)[0].counts()[-1])
 
 
 def test_cache_key_depends_on_every_parameter():

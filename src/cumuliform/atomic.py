@@ -9,6 +9,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
+try:
+    import fcntl
+except ImportError:  # no POSIX locks (Windows): file_lock locks nothing there
+    fcntl = None
+
 
 def _reserve_temp(target: Path, suffix: str = "") -> Path:
     """A fresh hidden temp file beside ``target`` (same file system, so the rename is atomic), created empty.
@@ -73,10 +78,6 @@ def file_lock(path: str | os.PathLike[str], wait: bool = True) -> Iterator[int]:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(target, os.O_RDWR | os.O_CREAT, 0o666)
     try:
-        try:
-            import fcntl
-        except ImportError:
-            fcntl = None
         if fcntl is not None:
             fcntl.flock(fd, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
         yield fd

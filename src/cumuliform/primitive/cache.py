@@ -28,6 +28,12 @@ def cache_path(params: PrimitiveParams) -> Path:
     return cache_dir() / f"primitive-{params.digest()}-s{SOLVER_VERSION}-f{FORMAT_VERSION}{SUFFIX}"
 
 
+def cache_lock_path(params: PrimitiveParams) -> Path:
+    """The lock file beside a cached set, held while it is read or built (``cached_primitive``)."""
+    path = cache_path(params)
+    return path.with_name(f".{path.name}.lock")
+
+
 def cached_primitive(params: PrimitiveParams | None = None, progress: Progress | None = None,
                      rebuild: bool = False) -> tuple[PrimitiveSet, Path, bool]:
     """The primitive set for ``params`` (default: paper Figure 2), building and caching it on first use.
@@ -38,7 +44,7 @@ def cached_primitive(params: PrimitiveParams | None = None, progress: Progress |
     """
     params = params or PrimitiveParams()
     path = cache_path(params)
-    with file_lock(path.with_name(f".{path.name}.lock")):
+    with file_lock(cache_lock_path(params)):
         if path.exists() and not rebuild:
             try:
                 return read_primitive(path), path, False
